@@ -1,0 +1,45 @@
+# sdp-service developer commands. `make help` lists them.
+SHELL := /bin/bash
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+DATA_DIR ?= ./sdp-data
+
+.PHONY: help venv test lint typecheck pytest demo demo-stop tables bench clean system-deps
+
+help:  ## list the targets
+	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-12s %s\n", $$1, $$2}'
+
+$(BIN)/python:
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+
+# torch first, pinned, so that pip takes the CPU wheel on disk instead of a multi-GB CUDA build.
+$(STAMP): $(BIN)/python pyproject.toml
+	$(BIN)/pip install -q torch==2.13.0
+	$(BIN)/pip install -q -e '.[dev]'
+	touch $(STAMP)
+
+venv: $(STAMP)  ## create .venv and install the package with dev extras
+
+system-deps:  ## headless chromium + chromedriver for the dashboard browser test (Debian, needs root)
+	@command -v chromium >/dev/null && command -v chromedriver >/dev/null || \
+	  (command -v apt-get >/dev/null && [ "$$(id -u)" = 0 ] && \
+	   (apt-get update -qq; DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver >/dev/null) \
+	   || echo "chromium not installed: the browser tests will be skipped")
+
+lint: $(STAMP)  ## ruff lint + format check
+	$(BIN)/ruff check sdp service workers tests benchmarks examples
+	$(BIN)/ruff format --check sdp service workers tests benchmarks examples
+
+typecheck: $(STAMP)  ## mypy on service/ and workers/
+	$(BIN)/mypy service workers
+
+pytest: $(STAMP)
+	$(BIN)/pytest $(PYTEST_ARGS)
+
+test: $(STAMP) system-deps lint typecheck pytest  ## set up .venv and run lint, mypy and the whole test suite
+
+clean:  ## remove caches (keeps .venv and data)
+	rm -rf .pytest_cache .ruff_cache .mypy_cache

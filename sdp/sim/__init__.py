@@ -1,0 +1,1 @@
+"""robosuite environments, scripted demonstrators and the closed-loop evaluator."""

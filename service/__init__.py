@@ -1,0 +1,1 @@
+"""The sdp-service HTTP service: registry database, REST API, serving and dashboard."""

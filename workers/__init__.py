@@ -1,0 +1,1 @@
+"""Celery jobs: learn (base, continual, multitask), transfer and evaluate."""
