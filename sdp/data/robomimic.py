@@ -1,0 +1,414 @@
+"""robomimic-format HDF5: write, read with validation, and convert raw robosuite demonstration files.
+
+Layout (robomimic's):
+
+    data                        attrs: total (samples), env_args (JSON: env_name, env_version, type,
+                                       env_kwargs with the controller configs)
+    data/demo_i                 attrs: num_samples
+    data/demo_i/obs/<key>       (T, D) float32, canonical key names (`object`, not `object-state`)
+    data/demo_i/actions         (T, Da) float32
+    data/demo_i/rewards         (T,)   float64
+    data/demo_i/dones           (T,)   int64
+    data/demo_i/states          (T, S) float64 flattened MuJoCo states [time, qpos, qvel]
+    mask/train, mask/valid      demo names as bytes
+
+Raw robosuite files (from robosuite's `collect_human_demonstrations.py`) hold only `states` and
+`actions` per demo, with `data.attrs["env"]`, `data.attrs["env_info"]` and a `model_file` per demo.
+`convert_raw` turns one into the layout above by *replaying the states* in the simulator (set each
+state, read its observations), not by re-executing the actions, which drifts.
+
+Nothing here unpickles anything: env_args are JSON and every array is a plain dataset.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import re
+from collections.abc import Callable, Iterable
+from typing import IO, Any
+
+import h5py
+import numpy as np
+
+from sdp.data.types import DatasetError, DemoSet, Episode, canonical_obs_key
+
+PathOrFile = str | os.PathLike[str] | IO[bytes]
+HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
+
+
+# -- writing -----------------------------------------------------------------------------------------
+
+
+def write_demos(
+    path: str | os.PathLike[str] | IO[bytes], demos: DemoSet, valid_fraction: float = 0.1, seed: int = 0
+) -> None:
+    """Write a DemoSet as robomimic HDF5. Demos are named demo_0.. in order (their `name` is ignored).
+
+    If `demos.masks` is empty, a random `valid_fraction` of the demos (at least one when there are
+    two or more) goes to mask/valid and the rest to mask/train; otherwise the given masks are
+    written, with names mapped to the written ones.
+    """
+    if not 0.0 <= valid_fraction < 1.0:
+        raise ValueError(f"valid_fraction must be in [0, 1), got {valid_fraction}")
+    if not demos.episodes:
+        raise DatasetError("no episodes to write", field="data")
+    for i, ep in enumerate(demos.episodes):
+        _check_episode(ep, f"episodes[{i}]")
+    names = [f"demo_{i}" for i in range(len(demos.episodes))]
+    renamed = {ep.name: n for ep, n in zip(demos.episodes, names, strict=True) if ep.name}
+    with h5py.File(path, "w") as f:
+        data = f.create_group("data")
+        data.attrs["total"] = int(demos.n_samples)
+        data.attrs["env_args"] = json.dumps(demos.env_args)
+        for name, ep in zip(names, demos.episodes, strict=True):
+            g = data.create_group(name)
+            g.attrs["num_samples"] = len(ep)
+            obs = g.create_group("obs")
+            for key, arr in ep.obs.items():
+                obs.create_dataset(canonical_obs_key(key), data=_as_2d(arr, np.float32))
+            g.create_dataset("actions", data=np.asarray(ep.actions, dtype=np.float32))
+            t = len(ep)
+            rewards = np.zeros(t) if ep.rewards is None else ep.rewards
+            dones = np.zeros(t) if ep.dones is None else ep.dones
+            g.create_dataset("rewards", data=np.asarray(rewards, dtype=np.float64).reshape(t))
+            g.create_dataset("dones", data=np.asarray(dones, dtype=np.int64).reshape(t))
+            if ep.states is not None:
+                g.create_dataset("states", data=np.asarray(ep.states, dtype=np.float64))
+        if demos.masks:
+            masks = {k: [renamed.get(n, n) for n in v] for k, v in demos.masks.items()}
+        else:
+            masks = split_train_valid(names, valid_fraction, seed)
+        mask = f.create_group("mask")
+        for key, members in masks.items():
+            mask.create_dataset(key, data=np.array(members, dtype="S"))
+
+
+def split_train_valid(names: list[str], valid_fraction: float, seed: int = 0) -> dict[str, list[str]]:
+    """robomimic-style random split: {"train": [...], "valid": [...]}, each in file order."""
+    n = len(names)
+    n_valid = 0 if valid_fraction <= 0 or n < 2 else min(n - 1, max(1, round(valid_fraction * n)))
+    valid = set(np.random.default_rng(seed).permutation(n)[:n_valid].tolist())
+    return {
+        "train": [m for i, m in enumerate(names) if i not in valid],
+        "valid": [m for i, m in enumerate(names) if i in valid],
+    }
+
+
+# -- reading -----------------------------------------------------------------------------------------
+
+
+def read_demos(
+    path_or_fileobj: PathOrFile, obs_keys: Iterable[str] | None = None, action_dim: int | None = None
+) -> DemoSet:
+    """Read and validate a robomimic HDF5 file (a path or a binary file object).
+
+    `obs_keys` (canonical or alias names) selects observations; all of them must be in every demo.
+    None reads every low-dimensional key. With `action_dim`, every demo's actions must have it.
+    Raises DatasetError naming the offending field for any malformed content.
+    """
+    wanted = None if obs_keys is None else [canonical_obs_key(k) for k in obs_keys]
+    with _open(path_or_fileobj) as f:
+        data = _data_group(f)
+        names = demo_names(data)
+        if not names:
+            raise DatasetError("the data group holds no demonstrations (no data/demo_* groups)", field="data")
+        episodes = [_read_episode(data, n, wanted, action_dim) for n in names]
+        env_args = _env_args(data)
+        masks = {}
+        if "mask" in f and isinstance(f["mask"], h5py.Group):
+            for key, ds in f["mask"].items():
+                masks[key] = [m.decode() if isinstance(m, bytes) else str(m) for m in np.asarray(ds).tolist()]
+    first = episodes[0]
+    for ep in episodes[1:]:
+        for key, arr in ep.obs.items():
+            if arr.shape[1] != first.obs[key].shape[1]:
+                raise DatasetError(
+                    f"obs {key!r} has {arr.shape[1]} dims in {ep.name} but {first.obs[key].shape[1]} in "
+                    f"{first.name}",
+                    field=f"data/{ep.name}/obs/{key}",
+                )
+        if set(ep.obs) != set(first.obs):
+            missing = sorted(set(first.obs) ^ set(ep.obs))
+            raise DatasetError(
+                f"{ep.name} and {first.name} have different obs keys ({missing})", field=f"data/{ep.name}/obs"
+            )
+        if ep.actions.shape[1] != first.actions.shape[1]:
+            raise DatasetError(
+                f"{ep.name} has {ep.actions.shape[1]}-dim actions, {first.name} {first.actions.shape[1]}-dim",
+                field=f"data/{ep.name}/actions",
+            )
+    return DemoSet(episodes=episodes, env_args=env_args, masks=masks)
+
+
+def demo_names(data: h5py.Group) -> list[str]:
+    """The demo groups of `data`, in numeric order (demo_2 before demo_10)."""
+    names = [k for k in data if k.startswith("demo") and isinstance(data[k], h5py.Group)]
+    return sorted(names, key=lambda n: (int(m.group()) if (m := re.search(r"\d+", n)) else -1, n))
+
+
+def _open(src: PathOrFile) -> h5py.File:
+    if isinstance(src, str | os.PathLike):
+        if not os.path.exists(src):
+            raise DatasetError(f"no such file: {os.fspath(src)}", field="file")
+        size = os.path.getsize(src)
+        with open(src, "rb") as fh:
+            head = fh.read(8)
+    else:
+        pos = src.tell()
+        src.seek(0, io.SEEK_END)
+        size = src.tell() - pos
+        src.seek(pos)
+        head = src.read(8)
+        src.seek(pos)
+    if size == 0:
+        raise DatasetError("the file is empty (0 bytes): expected a robomimic HDF5 file", field="file")
+    if head != HDF5_SIGNATURE:
+        raise DatasetError("not an HDF5 file: expected a robomimic HDF5 file (.hdf5)", field="file")
+    try:
+        return h5py.File(src, "r")
+    except OSError as exc:
+        raise DatasetError(f"unreadable HDF5 file: {exc}", field="file") from exc
+
+
+def _data_group(f: h5py.File) -> h5py.Group:
+    if "data" not in f or not isinstance(f["data"], h5py.Group):
+        raise DatasetError(
+            "no 'data' group: expected robomimic layout data/demo_i/{obs,actions}", field="data"
+        )
+    return f["data"]
+
+
+def _read_episode(data: h5py.Group, name: str, wanted: list[str] | None, action_dim: int | None) -> Episode:
+    g = data[name]
+    where = f"data/{name}"
+    if "actions" not in g:
+        raise DatasetError(f"{name} has no actions", field=f"{where}/actions")
+    if "obs" not in g or not isinstance(g["obs"], h5py.Group):
+        hint = (
+            " (states and actions only: a raw robosuite file; convert it with convert_raw)"
+            if "states" in g
+            else ""
+        )
+        raise DatasetError(f"{name} has no obs group{hint}", field=f"{where}/obs")
+    actions = np.asarray(g["actions"], dtype=np.float32)
+    if actions.ndim == 1:
+        actions = actions[:, None]
+    if actions.ndim != 2:
+        raise DatasetError(
+            f"{name}/actions must be (T, Da), got shape {actions.shape}", field=f"{where}/actions"
+        )
+    t = actions.shape[0]
+    if t == 0:
+        raise DatasetError(f"{name} is empty (0 steps)", field=f"{where}/actions")
+    if action_dim is not None and actions.shape[1] != action_dim:
+        raise DatasetError(
+            f"{name}/actions has dimension {actions.shape[1]}, expected {action_dim}",
+            field=f"{where}/actions",
+        )
+    _check_finite(actions, f"{where}/actions")
+    if "num_samples" in g.attrs and int(g.attrs["num_samples"]) != t:
+        raise DatasetError(
+            f"{name} says num_samples={int(g.attrs['num_samples'])} but has {t} actions",
+            field=f"{where}.attrs/num_samples",
+        )
+    obs = _read_obs(g["obs"], where, wanted, t)
+    extras: dict[str, np.ndarray | None] = {}
+    for key, dtype in (("rewards", np.float64), ("dones", np.int64), ("states", np.float64)):
+        if key not in g:
+            extras[key] = None
+            continue
+        arr = np.asarray(g[key], dtype=dtype)
+        if arr.shape[:1] != (t,):
+            raise DatasetError(
+                f"{name}/{key} has {arr.shape[0] if arr.ndim else 0} rows, actions have {t}",
+                field=f"{where}/{key}",
+            )
+        if key != "dones":
+            _check_finite(arr, f"{where}/{key}")
+        extras[key] = arr
+    return Episode(obs=obs, actions=actions, name=name, **extras)
+
+
+def _read_obs(group: h5py.Group, where: str, wanted: list[str] | None, t: int) -> dict[str, np.ndarray]:
+    present = {canonical_obs_key(k): k for k in reversed(list(group.keys()))}  # canonical -> stored
+    if wanted is None:
+        keys = [k for k, stored in present.items() if group[stored].ndim <= 2]
+        keys.sort()
+    else:
+        keys = wanted
+        for key in keys:
+            if key not in present:
+                raise DatasetError(
+                    f"obs key {key!r} is missing (the file has {sorted(present)})", field=f"{where}/obs/{key}"
+                )
+    obs: dict[str, np.ndarray] = {}
+    for key in keys:
+        ds = group[present[key]]
+        if ds.ndim > 2:
+            raise DatasetError(
+                f"obs {key!r} is not low-dimensional (shape {ds.shape})", field=f"{where}/obs/{key}"
+            )
+        arr = _as_2d(np.asarray(ds), np.float32)
+        if arr.shape[0] != t:
+            raise DatasetError(
+                f"obs {key!r} has {arr.shape[0]} steps but actions have {t}", field=f"{where}/obs/{key}"
+            )
+        _check_finite(arr, f"{where}/obs/{key}")
+        obs[key] = arr
+    return obs
+
+
+def _env_args(data: h5py.Group) -> dict[str, Any]:
+    raw = data.attrs.get("env_args")
+    if raw is None:
+        return {}
+    if isinstance(raw, bytes):
+        raw = raw.decode()
+    try:
+        out = json.loads(str(raw))
+    except json.JSONDecodeError as exc:
+        raise DatasetError(
+            f"data.attrs['env_args'] is not valid JSON: {exc}", field="data.attrs/env_args"
+        ) from exc
+    if not isinstance(out, dict):
+        raise DatasetError("data.attrs['env_args'] must be a JSON object", field="data.attrs/env_args")
+    return out
+
+
+def _as_2d(arr: Any, dtype: Any) -> np.ndarray:
+    a = np.asarray(arr, dtype=dtype)
+    return a[:, None] if a.ndim == 1 else a.reshape(a.shape[0], -1) if a.ndim > 2 else a
+
+
+def _check_finite(arr: np.ndarray, field: str) -> None:
+    if not np.all(np.isfinite(arr)):
+        bad = int(np.size(arr) - np.count_nonzero(np.isfinite(arr)))
+        raise DatasetError(f"{field} contains {bad} NaN or infinite values", field=field)
+
+
+def _check_episode(ep: Episode, where: str) -> None:
+    t = len(ep)
+    if t == 0:
+        raise DatasetError(f"{where} is empty", field=f"{where}.actions")
+    for key, arr in ep.obs.items():
+        if np.asarray(arr).shape[0] != t:
+            raise DatasetError(
+                f"{where} obs {key!r} has {np.asarray(arr).shape[0]} steps, actions {t}",
+                field=f"{where}.obs.{key}",
+            )
+    for key in ("rewards", "dones", "states"):
+        arr = getattr(ep, key)
+        if arr is not None and np.asarray(arr).shape[0] != t:
+            raise DatasetError(
+                f"{where}.{key} has {np.asarray(arr).shape[0]} rows, actions {t}", field=f"{where}.{key}"
+            )
+
+
+# -- raw robosuite files -----------------------------------------------------------------------------
+
+
+def raw_env_args(data: h5py.Group) -> dict[str, Any]:
+    """robomimic env_args for a raw robosuite file, from data.attrs env / env_info / repository_version."""
+    if "env" not in data.attrs:
+        raise DatasetError(
+            "raw file has no data.attrs['env'] (the robosuite env name)", field="data.attrs/env"
+        )
+    info: dict[str, Any] = {}
+    if "env_info" in data.attrs:
+        try:
+            info = json.loads(_text(data.attrs["env_info"]))
+        except json.JSONDecodeError as exc:
+            raise DatasetError(
+                f"data.attrs['env_info'] is not valid JSON: {exc}", field="data.attrs/env_info"
+            ) from exc
+    from sdp.sim.envs import default_env_kwargs
+
+    kwargs = default_env_kwargs()
+    kwargs.update({k: v for k, v in info.items() if k not in ("env_name",)})
+    return {
+        "env_name": _text(data.attrs["env"]),
+        "env_version": _text(data.attrs.get("repository_version", "")),
+        "type": 1,
+        "env_kwargs": kwargs,
+    }
+
+
+def convert_raw(
+    in_path: PathOrFile,
+    out_path: str | os.PathLike[str],
+    *,
+    valid_fraction: float = 0.1,
+    seed: int = 0,
+    progress: Callable[[int, int], None] | None = None,
+) -> DemoSet:
+    """Convert a raw robosuite demo file (states + actions) to robomimic HDF5 with observations.
+
+    For each demo the sim is reloaded from its `model_file` (if present), then each recorded state is
+    set and its observations read (see `SimEnv.set_state`). Rewards/dones mark the steps whose next
+    state succeeds; the last step is marked done, since robosuite keeps only successful demos.
+    Returns the converted DemoSet (also written to `out_path`, with each demo's model_file).
+    """
+    from sdp.sim.envs import make_env_from_args
+
+    with _open(in_path) as f:
+        data = _data_group(f)
+        names = demo_names(data)
+        if not names:
+            raise DatasetError("the data group holds no demonstrations (no data/demo_* groups)", field="data")
+        env_args = raw_env_args(data)
+        env = make_env_from_args(env_args)
+        episodes, models = [], []
+        try:
+            for i, name in enumerate(names):
+                g = data[name]
+                for key in ("states", "actions"):
+                    if key not in g:
+                        raise DatasetError(f"raw {name} has no {key}", field=f"data/{name}/{key}")
+                states = np.asarray(g["states"], dtype=np.float64)
+                actions = np.asarray(g["actions"], dtype=np.float32)
+                if states.ndim != 2 or actions.ndim != 2 or states.shape[0] != actions.shape[0]:
+                    raise DatasetError(
+                        f"raw {name}: states {states.shape} and actions {actions.shape} "
+                        "must be (T, S) and (T, Da)",
+                        field=f"data/{name}/states",
+                    )
+                _check_finite(states, f"data/{name}/states")
+                _check_finite(actions, f"data/{name}/actions")
+                model = _text(g.attrs["model_file"]) if "model_file" in g.attrs else None
+                if model is not None:
+                    env.load_model_xml(model)
+                else:
+                    env.reset()
+                episodes.append(_replay(env, states, actions, name))
+                models.append(model)
+                if progress:
+                    progress(i + 1, len(names))
+        finally:
+            env.close()
+    demos = DemoSet(episodes=episodes, env_args=env.env_args)
+    write_demos(out_path, demos, valid_fraction=valid_fraction, seed=seed)
+    with h5py.File(out_path, "a") as f:
+        for i, model in enumerate(models):
+            if model is not None:
+                f[f"data/demo_{i}"].attrs["model_file"] = model
+    return demos
+
+
+def _replay(env: Any, states: np.ndarray, actions: np.ndarray, name: str) -> Episode:
+    frames, success = [], []
+    for s in states:
+        frames.append(env.set_state(s))
+        success.append(env.is_success())
+    t = len(states)
+    keys = [k for k in frames[0] if k != "object-state"]
+    obs = {k: np.stack([fr[k] for fr in frames]).astype(np.float32).reshape(t, -1) for k in keys}
+    rewards = np.array(success[1:] + [True], dtype=np.float64)
+    return Episode(
+        obs=obs, actions=actions, rewards=rewards, dones=rewards.astype(np.int64), states=states, name=name
+    )
+
+
+def _text(v: Any) -> str:
+    return v.decode() if isinstance(v, bytes) else str(v)

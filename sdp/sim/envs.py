@@ -1,0 +1,270 @@
+"""robosuite environments behind short task names, built headless and seeded per episode.
+
+`make_env("lift", seed)` returns a `SimEnv`: a thin wrapper whose observations are a pure function of
+the simulator state. That matters for three reasons:
+
+- robosuite's own `step()` returns observations sampled at the *first* substep of the control period
+  (and relative-pose sensors read last period's cache), so they lag the state by up to 50 ms.
+  `SimEnv` calls `sim.forward()` and refreshes the observables twice, so that the observation of
+  state s is the same whether s was reached by stepping, or set from a recorded state
+  (`set_state`, used to convert raw demonstration files). Training data, evaluation and replay then
+  agree bit for bit.
+- Episode i's initial placement is a deterministic function of (seed, i), however episodes are split
+  over processes: every process builds its env with the same construction seed (the model, e.g. the
+  Lift cube's size, is sampled once at construction because `hard_reset=False`), and `reset(s)`
+  reseeds the env's generator *in place* before resetting. The placement samplers hold a reference
+  to that generator, so reassigning `env.rng` would not work. A reset costs ~5 ms, a fresh env ~0.5 s.
+- `object-state` is also exposed as `object` (robomimic's name).
+
+Observation quaternions are (x, y, z, w), as robosuite gives them.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from sdp.data.types import canonical_obs_key
+
+ROBOT = "Panda"
+ENV_VERSION = "1.5.2"  # the robosuite version these tasks were built and tuned with
+UNREPRODUCIBLE_OBS = frozenset({"robot0_joint_acc"})  # not a function of the sim state (see observe)
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """A short task name and the robosuite environment behind it."""
+
+    name: str  # short name, e.g. "can"
+    env_name: str  # robosuite environment class, e.g. "PickPlaceCan"
+    max_steps: int  # default episode cap at 20 Hz (see TASKS)
+    description: str = ""
+
+    def __post_init__(self) -> None:
+        if self.max_steps <= 0:
+            raise ValueError(f"max_steps must be positive, got {self.max_steps}")
+
+
+# Default caps at 20 Hz. The scripted demonstrators finish in roughly half of these (see
+# benchmarks/results/demonstrators.json); a learned policy gets the slack that robomimic's
+# evaluation horizons also give.
+TASKS: dict[str, TaskSpec] = {
+    "lift": TaskSpec("lift", "Lift", 200, "lift the red cube off the table"),
+    "can": TaskSpec("can", "PickPlaceCan", 400, "move the can into its bin compartment"),
+    "square": TaskSpec("square", "NutAssemblySquare", 500, "put the square nut onto its peg"),
+    "stack": TaskSpec("stack", "Stack", 400, "stack the red cube on the green cube"),
+}
+
+
+def task_spec(task: str) -> TaskSpec:
+    """The TaskSpec of a short task name, or the TaskSpec whose env_name is `task`."""
+    if task in TASKS:
+        return TASKS[task]
+    for spec in TASKS.values():
+        if spec.env_name == task:
+            return spec
+    raise ValueError(f"unknown task {task!r}: expected one of {sorted(TASKS)}")
+
+
+def controller_config() -> dict[str, Any]:
+    """robosuite's BASIC composite controller for the Panda: OSC_POSE arm (delta, base frame) + gripper.
+
+    Only the `right` part is kept: the Panda has no other parts, and robosuite warns about each one.
+    """
+    import robosuite
+
+    cfg = robosuite.load_composite_controller_config(controller="BASIC", robot=ROBOT)
+    cfg["body_parts"] = {"right": cfg["body_parts"]["right"]}
+    return cfg
+
+
+def default_env_kwargs(seed: int = 0) -> dict[str, Any]:
+    """The keyword arguments of `robosuite.make` (besides env_name): headless, low-dim, 20 Hz."""
+    return {
+        "robots": ROBOT,
+        "controller_configs": controller_config(),
+        "has_renderer": False,
+        "has_offscreen_renderer": False,
+        "use_camera_obs": False,
+        "use_object_obs": True,
+        "control_freq": 20,
+        "hard_reset": False,  # ~100x faster resets; placements are still resampled
+        "reward_shaping": False,
+        "ignore_done": True,  # episode caps are ours (TaskSpec.max_steps)
+        "seed": int(seed),  # construction seed: fixes the model (e.g. the Lift cube's size)
+    }
+
+
+def env_args(task: str, seed: int = 0) -> dict[str, Any]:
+    """robomimic-style `env_args` (JSON-able) that `make_env_from_args` turns back into the env."""
+    spec = task_spec(task)
+    return {
+        "env_name": spec.env_name,
+        "env_version": ENV_VERSION,
+        "type": 1,  # robomimic's EnvType.ROBOSUITE_TYPE
+        "env_kwargs": default_env_kwargs(seed),
+    }
+
+
+def episode_seed(seed: int, index: int) -> int:
+    """The seed of episode `index` of a run seeded `seed` (a 32-bit int, distinct across (seed, index))."""
+    return int(np.random.SeedSequence([int(seed), int(index)]).generate_state(1)[0])
+
+
+def make_env(task: str, seed: int = 0, **overrides: Any) -> SimEnv:
+    """Build the env of a short task name (lift, can, square, stack). `overrides` go to robosuite.make."""
+    args = env_args(task, seed)
+    args["env_kwargs"].update(overrides)
+    return make_env_from_args(args)
+
+
+def make_env_from_args(env_args: dict[str, Any], seed: int | None = None) -> SimEnv:
+    """Rebuild an env from robomimic-style env_args; `seed` overrides the recorded construction seed.
+
+    Rendering and camera settings are forced headless and low-dim whatever the file says, since the
+    observations this project reads are low-dim.
+    """
+    import robosuite
+
+    _quiet_robosuite()
+    if "env_name" not in env_args:
+        raise ValueError("env_args has no env_name")
+    kwargs = copy.deepcopy(dict(env_args.get("env_kwargs", {})))
+    kwargs.update(has_renderer=False, has_offscreen_renderer=False, use_camera_obs=False)
+    kwargs.setdefault("robots", ROBOT)
+    kwargs.setdefault("use_object_obs", True)
+    kwargs.setdefault("control_freq", 20)
+    kwargs.setdefault("hard_reset", False)
+    kwargs.setdefault("ignore_done", True)
+    kwargs.setdefault("controller_configs", controller_config())
+    for key in ("camera_names", "camera_heights", "camera_widths", "camera_depths", "render_camera"):
+        kwargs.pop(key, None)
+    if seed is not None:
+        kwargs["seed"] = int(seed)
+    kwargs.setdefault("seed", 0)
+    env = robosuite.make(env_args["env_name"], **kwargs)
+    out_args = {
+        "env_name": env_args["env_name"],
+        "env_version": env_args.get("env_version", ENV_VERSION),
+        "type": 1,
+        "env_kwargs": {**kwargs, "robots": kwargs["robots"]},
+    }
+    return SimEnv(env, out_args)
+
+
+def _quiet_robosuite() -> None:
+    # robosuite logs an INFO line per controller load; keep warnings and errors.
+    logging.getLogger("robosuite_logs").setLevel(logging.WARNING)
+
+
+class SimEnv:
+    """A robosuite env whose observations are a pure function of the simulator state."""
+
+    def __init__(self, env: Any, env_args: dict[str, Any]):
+        self.env = env  # the robosuite env
+        self.env_args = env_args  # JSON-able; make_env_from_args(env_args) rebuilds it
+        self.env_name: str = env_args["env_name"]
+        spec = next((s for s in TASKS.values() if s.env_name == self.env_name), None)
+        self.task: str | None = spec.name if spec else None
+        self.max_steps: int = spec.max_steps if spec else 500
+        self.action_dim: int = int(env.action_dim)
+        self.t = 0  # steps since the last reset
+
+    # -- episode control -------------------------------------------------------------------------
+
+    def reset(self, seed: int | None = None) -> dict[str, np.ndarray]:
+        """Start an episode. With `seed`, the placement is a deterministic function of it."""
+        if seed is not None:
+            self.env.rng.bit_generator.state = np.random.default_rng(int(seed)).bit_generator.state
+        self.env.reset()
+        self.t = 0
+        return self.observe()
+
+    def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool]:
+        """Apply one action (Da,) for one control period. Returns (obs, reward, success)."""
+        action = np.asarray(action, dtype=np.float64).reshape(-1)
+        if action.shape[0] != self.action_dim:
+            raise ValueError(f"action has {action.shape[0]} dims, the env expects {self.action_dim}")
+        _, reward, _, _ = self.env.step(np.clip(action, -1.0, 1.0))
+        self.t += 1
+        obs = self.observe()
+        return obs, float(reward), self.is_success()
+
+    def observe(self) -> dict[str, np.ndarray]:
+        """Observations of the current state; `object-state` is also given as `object`.
+
+        `robot0_joint_acc` is left out (also from `robot0_proprio-state`): MuJoCo's qacc depends on the
+        last actuator command, which a recorded state does not hold, so it could not be reproduced.
+        """
+        env = self.env
+        env.sim.forward()  # after mj_step, positions still describe the pre-integration state
+        env._update_observables(force=True)  # relative-pose sensors read the cache: fill it first
+        env._update_observables(force=True)
+        obs: dict[str, np.ndarray] = {}
+        groups: dict[str, list[np.ndarray]] = {}
+        for name, observable in env._observables.items():
+            if not (observable.is_enabled() and observable.is_active()) or name in UNREPRODUCIBLE_OBS:
+                continue
+            value = np.array(observable.obs, dtype=np.float64).reshape(-1)
+            obs[name] = value
+            groups.setdefault(f"{observable.modality}-state", []).append(value)
+        for modality, values in groups.items():
+            if modality != "image-state":
+                obs[modality] = np.concatenate(values)
+        for k in list(obs):
+            obs.setdefault(canonical_obs_key(k), obs[k])
+        return obs
+
+    def is_success(self) -> bool:
+        return bool(self.env._check_success())
+
+    # -- state and model -------------------------------------------------------------------------
+
+    def get_state(self) -> np.ndarray:
+        """The flattened MuJoCo state (S,) = [time, qpos, qvel], as robosuite records it."""
+        return np.array(self.env.sim.get_state().flatten())
+
+    def set_state(self, state: np.ndarray) -> dict[str, np.ndarray]:
+        """Set a flattened state (no stepping) and return its observations."""
+        state = np.asarray(state, dtype=np.float64).reshape(-1)
+        expected = self.get_state().shape[0]
+        if state.shape[0] != expected:
+            raise ValueError(f"state has {state.shape[0]} entries, this env's states have {expected}")
+        self.env.sim.set_state_from_flattened(state)
+        return self.observe()
+
+    def model_xml(self) -> str:
+        """The MuJoCo model as XML, as robosuite's DataCollectionWrapper stores it (`model_file`)."""
+        return self.env.sim.model.get_xml()
+
+    def load_model_xml(self, xml: str) -> None:
+        """Reload the sim from a recorded model XML (asset paths are remapped to this install)."""
+        self.env.reset_from_xml_string(self.env.edit_model_xml(xml))
+        self.t = 0
+
+    # -- privileged layout for scripted demonstrators --------------------------------------------
+
+    def layout(self) -> dict[str, Any]:
+        """Fixed scene constants (bin, pegs, table height) that scripted demonstrators may use."""
+        return env_layout(self.env)
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def env_layout(env: Any) -> dict[str, Any]:
+    """Fixed scene constants of a robosuite env, as plain lists (JSON-able)."""
+    out: dict[str, Any] = {"env_name": type(env).__name__}
+    if hasattr(env, "table_offset"):
+        out["table_z"] = float(np.asarray(env.table_offset)[2])
+    if hasattr(env, "target_bin_placements") and getattr(env, "object_id", None) is not None:
+        out["bin_target"] = [float(x) for x in env.target_bin_placements[env.object_id]]
+        out["bin_z"] = float(env.bin2_pos[2])
+    if hasattr(env, "peg1_body_id"):
+        peg_id = env.peg1_body_id if getattr(env, "nut_id", 0) == 0 else env.peg2_body_id
+        out["peg_pos"] = [float(x) for x in env.sim.data.body_xpos[peg_id]]
+    return out

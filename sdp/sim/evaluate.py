@@ -1,0 +1,345 @@
+"""Closed-loop evaluation of a policy in robosuite, optionally over several processes.
+
+A policy is any callable with the `Policy` protocol below. The evaluator keeps the last To frames of
+every observation key (at an episode's start the first frame is repeated To times, as Diffusion
+Policy does), asks the policy for an action chunk, executes all Ta actions of it, then asks again.
+An episode ends at the first step where the task succeeds, or after `max_steps` steps.
+
+Episode i is seeded `episode_seed(seed, i)` in an env built with construction seed `seed` (see
+`sdp.sim.envs`), so results are the same whichever process runs which episode: a deterministic
+policy gives identical results with workers=1 and workers=4.
+"""
+
+from __future__ import annotations
+
+import inspect
+import logging
+import multiprocessing as mp
+import os
+import sys
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from sdp.sim.envs import SimEnv, episode_seed, make_env, task_spec
+from sdp.sim.stats import wilson_interval
+
+log = logging.getLogger(__name__)
+
+
+@runtime_checkable
+class Policy(Protocol):
+    """What the evaluator drives. Only `__call__` is required.
+
+    - `__call__(obs_history) -> actions`: `obs_history` maps every observation key to a float32 array
+      (To, D), oldest frame first; it returns an action chunk (Ta, Da) (a single action (Da,) is
+      taken as Ta=1). All Ta actions are executed before the next call.
+    - `reset()` (optional): called at the start of every episode. If it accepts a `seed` argument the
+      evaluator passes the episode's seed, so that a stochastic policy can be made deterministic per
+      episode however episodes are spread over processes.
+    - `n_obs_steps` (optional attribute, default 2): To, how many frames of history to keep.
+    - `trace(obs_history) -> dict` (optional): called right after each policy call in episode
+      `trace_episode`; its JSON-able results are stored with the env step index (e.g. router scores
+      per expert, which the dashboard plots).
+    """
+
+    def __call__(self, obs_history: dict[str, np.ndarray]) -> np.ndarray: ...
+
+
+@dataclass
+class EpisodeResult:
+    index: int  # episode number within the evaluation
+    seed: int  # the env seed of this episode: episode_seed(seed, index)
+    success: bool
+    steps: int  # env steps taken (stops at the first success)
+    wall_time: float  # seconds
+
+
+@dataclass
+class EvalResult:
+    task: str
+    episodes: list[EpisodeResult]
+    seed: int
+    max_steps: int
+    workers: int
+    wall_time: float  # seconds for the whole evaluation, process start-up included
+    trace: list[dict[str, Any]] | None = None  # [{"step": t, **policy.trace(...)}, ...] of trace_episode
+    video: str | None = None  # path of the recorded video (file, or folder of PNGs)
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def n_episodes(self) -> int:
+        return len(self.episodes)
+
+    @property
+    def successes(self) -> int:
+        return sum(e.success for e in self.episodes)
+
+    @property
+    def success_rate(self) -> float:
+        return self.successes / self.n_episodes if self.episodes else 0.0
+
+    @property
+    def ci95(self) -> tuple[float, float]:
+        return wilson_interval(self.successes, self.n_episodes)
+
+    @property
+    def mean_steps(self) -> float:
+        return float(np.mean([e.steps for e in self.episodes])) if self.episodes else 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        low, high = self.ci95
+        return {
+            "task": self.task,
+            "n_episodes": self.n_episodes,
+            "successes": self.successes,
+            "success_rate": self.success_rate,
+            "ci95": [low, high],
+            "mean_steps": self.mean_steps,
+            "seed": self.seed,
+            "max_steps": self.max_steps,
+            "workers": self.workers,
+            "wall_time": self.wall_time,
+            "episodes": [asdict(e) for e in self.episodes],
+            "trace": self.trace,
+            "video": self.video,
+            **self.extra,
+        }
+
+
+ProgressFn = Callable[[int, int, int], None]  # (done episodes, total, successes so far)
+
+
+def evaluate(
+    policy: Policy | None = None,
+    *,
+    policy_factory: Callable[[], Policy] | None = None,
+    task: str,
+    episodes: int,
+    max_steps: int | None = None,
+    seed: int = 0,
+    workers: int = 1,
+    trace_episode: int | None = 0,
+    video_path: str | os.PathLike[str] | None = None,
+    video_episode: int | None = None,
+    progress: ProgressFn | None = None,
+) -> EvalResult:
+    """Roll a policy out for `episodes` episodes of `task` and report per-episode and overall success.
+
+    With workers=1, `policy` (or `policy_factory()`) runs in this process. With workers>1, each of
+    `workers` spawned processes builds its own policy from `policy_factory`, a picklable zero-arg
+    callable (e.g. a module-level function or a functools.partial of one). `video_path` records
+    episode `video_episode` (default: `trace_episode`, else 0) as mp4, or PNG frames if no mp4
+    writer works; it needs an offscreen GL context (MUJOCO_GL=egl).
+    """
+    spec = task_spec(task)
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    if (policy is None) == (policy_factory is None):
+        raise ValueError("give exactly one of policy and policy_factory")
+    if workers > 1 and policy_factory is None:
+        raise ValueError("workers > 1 needs policy_factory (each process builds its own policy)")
+    max_steps = int(max_steps or spec.max_steps)
+    if video_episode is None:
+        video_episode = trace_episode if trace_episode is not None else 0
+    video = str(video_path) if video_path else None
+    job = _Job(spec.name, seed, max_steps, trace_episode, video, video_episode)
+
+    t0 = time.perf_counter()
+    results: list[tuple[EpisodeResult, list[dict[str, Any]] | None, str | None]] = []
+    n_success = 0
+    workers = min(workers, episodes)
+    if workers == 1:
+        runner = _Runner(job, policy if policy is not None else policy_factory())  # type: ignore[misc]
+        for i in range(episodes):
+            results.append(runner.run(i))
+            n_success += results[-1][0].success
+            if progress:
+                progress(len(results), episodes, n_success)
+    else:
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(workers, initializer=_init_worker, initargs=(job, policy_factory)) as pool:
+            for res in pool.imap_unordered(_run_in_worker, range(episodes), chunksize=1):
+                results.append(res)
+                n_success += res[0].success
+                if progress:
+                    progress(len(results), episodes, n_success)
+    results.sort(key=lambda r: r[0].index)
+    trace = next((r[1] for r in results if r[1] is not None), None)
+    video = next((r[2] for r in results if r[2] is not None), None)
+    return EvalResult(
+        task=spec.name,
+        episodes=[r[0] for r in results],
+        seed=seed,
+        max_steps=max_steps,
+        workers=workers,
+        wall_time=time.perf_counter() - t0,
+        trace=trace,
+        video=video,
+    )
+
+
+@dataclass(frozen=True)
+class _Job:
+    task: str
+    seed: int
+    max_steps: int
+    trace_episode: int | None
+    video_path: str | None
+    video_episode: int
+
+
+class _Runner:
+    """One env and one policy; runs episodes by index."""
+
+    def __init__(self, job: _Job, policy: Policy):
+        self.job = job
+        self.policy = policy
+        self.env: SimEnv = make_env(job.task, job.seed)
+        self.n_obs = int(getattr(policy, "n_obs_steps", 2) or 1)
+        reset = getattr(policy, "reset", None)
+        self._reset = reset if callable(reset) else None
+        self._reset_takes_seed = self._reset is not None and _accepts(self._reset, "seed")
+        trace = getattr(policy, "trace", None)
+        self._trace = trace if callable(trace) else None
+
+    def run(self, index: int) -> tuple[EpisodeResult, list[dict[str, Any]] | None, str | None]:
+        job, env = self.job, self.env
+        t0 = time.perf_counter()
+        ep_seed = episode_seed(job.seed, index)
+        obs = env.reset(ep_seed)
+        if self._reset is not None:
+            self._reset(seed=ep_seed) if self._reset_takes_seed else self._reset()
+        history = {k: deque([_f32(v)] * self.n_obs, maxlen=self.n_obs) for k, v in obs.items()}
+        tracing = self._trace is not None and index == job.trace_episode
+        trace: list[dict[str, Any]] | None = [] if tracing else None
+        recording = job.video_path is not None and index == job.video_episode
+        recorder = _VideoRecorder(env, job.video_path) if recording else None  # type: ignore[arg-type]
+        steps, success = 0, False
+        while steps < job.max_steps and not success:
+            frames = {k: np.stack(v) for k, v in history.items()}  # key -> (To, D)
+            chunk = np.asarray(self.policy(frames), dtype=np.float64)
+            if chunk.ndim == 1:
+                chunk = chunk[None]
+            if chunk.ndim != 2 or chunk.shape[1] != env.action_dim or chunk.shape[0] == 0:
+                expected = f"(Ta, {env.action_dim})"
+                raise ValueError(f"policy returned actions of shape {chunk.shape}, expected {expected}")
+            if trace is not None:
+                trace.append({"step": steps, **self._trace(frames)})  # type: ignore[misc]
+            for action in chunk:
+                obs, _, success = env.step(action)
+                steps += 1
+                for k, v in obs.items():
+                    history[k].append(_f32(v))
+                if recorder:
+                    recorder.capture()
+                if success or steps >= job.max_steps:
+                    break
+        video = recorder.close() if recorder else None
+        result = EpisodeResult(index, ep_seed, bool(success), steps, time.perf_counter() - t0)
+        return result, trace, video
+
+
+def _f32(v: np.ndarray) -> np.ndarray:
+    return np.asarray(v, dtype=np.float32).reshape(-1)
+
+
+def _accepts(fn: Callable[..., Any], name: str) -> bool:
+    try:
+        params = inspect.signature(fn).parameters
+    except (TypeError, ValueError):
+        return False
+    return name in params or any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
+
+
+# -- worker processes --------------------------------------------------------------------------------
+
+_RUNNER: _Runner | None = None
+
+
+def _init_worker(job: _Job, factory: Callable[[], Policy]) -> None:
+    global _RUNNER
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+    policy = factory()
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(1)
+    _RUNNER = _Runner(job, policy)
+
+
+def _run_in_worker(index: int) -> tuple[EpisodeResult, list[dict[str, Any]] | None, str | None]:
+    assert _RUNNER is not None, "worker not initialised"
+    return _RUNNER.run(index)
+
+
+# -- video -------------------------------------------------------------------------------------------
+
+
+class _VideoRecorder:
+    """Renders each step offscreen (robosuite's EGL context); writes mp4 (OpenCV) or PNG frames.
+
+    The context is attached to this env's sim for one episode only. Its images come out upside-down
+    and are flipped. Rendering only reads the simulation, so a recorded episode equals an unrecorded one.
+    """
+
+    def __init__(self, env: SimEnv, path: str, camera: str = "frontview", size: tuple[int, int] = (256, 256)):
+        self.path = Path(path)
+        self.frames: list[np.ndarray] = []
+        self.sim = env.env.sim
+        self.camera = camera
+        self.size = size
+        self.ok = False
+        try:
+            from robosuite.utils.binding_utils import MjRenderContextOffscreen
+
+            self.sim.add_render_context(MjRenderContextOffscreen(self.sim, device_id=-1))
+            self.ok = True
+            self.capture()
+        except Exception as exc:  # no GL context: the evaluation goes on without video
+            log.warning("video disabled: cannot render offscreen (%s)", exc)
+            self.ok = False
+
+    def capture(self) -> None:
+        if self.ok:
+            w, h = self.size
+            img = self.sim.render(width=w, height=h, camera_name=self.camera)
+            self.frames.append(np.ascontiguousarray(img[::-1]))  # (H, W, 3) uint8 RGB, upright
+
+    def close(self) -> str | None:
+        if self.ok:
+            self.sim._render_context_offscreen = None  # free the GL context
+        if not self.ok or not self.frames:
+            return None
+        return write_video(self.frames, self.path)
+
+
+def write_video(frames: list[np.ndarray], path: Path, fps: int = 20) -> str:
+    """Write RGB frames (H, W, 3) as an mp4 at `path`; if that fails, as PNGs in a folder `path`."""
+    import cv2
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    h, w = frames[0].shape[:2]
+    if path.suffix.lower() == ".mp4":
+        writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+        if writer.isOpened():
+            for f in frames:
+                writer.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+            writer.release()
+            if path.exists() and path.stat().st_size > 0:
+                return str(path)
+        log.warning("mp4 writing failed; writing PNG frames instead")
+    folder = path.with_suffix("") if path.suffix else path
+    folder.mkdir(parents=True, exist_ok=True)
+    for i, f in enumerate(frames):
+        cv2.imwrite(str(folder / f"frame_{i:04d}.png"), cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+    return str(folder)
+
+
+__all__ = ["EpisodeResult", "EvalResult", "Policy", "evaluate", "wilson_interval", "write_video"]
