@@ -263,6 +263,7 @@ def env_layout(env: Any) -> dict[str, Any]:
         out["table_z"] = float(np.asarray(env.table_offset)[2])
     if hasattr(env, "target_bin_placements") and getattr(env, "object_id", None) is not None:
         out["bin_target"] = [float(x) for x in env.target_bin_placements[env.object_id]]
+        out["bin_half"] = [float(x) / 4.0 for x in env.bin_size[:2]]  # the compartment's half extents
         out["bin_z"] = float(env.bin2_pos[2])
     if hasattr(env, "peg1_body_id"):
         peg_id = env.peg1_body_id if getattr(env, "nut_id", 0) == 0 else env.peg2_body_id

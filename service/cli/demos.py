@@ -1,0 +1,119 @@
+"""`sdp demos`: make demonstration datasets (robomimic HDF5) with the scripted demonstrators."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from service.cli import app
+
+demos_app = typer.Typer(
+    help="Make robomimic-format demonstration datasets in simulation.",
+    no_args_is_help=True,
+    add_completion=False,
+)
+app.add_typer(
+    demos_app,
+    name="demos",
+    help="Make demonstration datasets (robomimic HDF5) with scripted demonstrators in robosuite.",
+)
+
+TASK_NAMES = ("lift", "can", "square", "stack")
+
+
+@demos_app.command("generate")
+def generate(
+    task: str = typer.Option(
+        ...,
+        "--task",
+        "-t",
+        help=f"Task to demonstrate: one of {', '.join(TASK_NAMES)} (robosuite, Panda arm).",
+    ),
+    episodes: int = typer.Option(
+        100, "--episodes", "-n", min=1, help="Episodes to attempt; only the successful ones are kept."
+    ),
+    out: Path = typer.Option(
+        ..., "--out", "-o", help="Output file (robomimic HDF5, e.g. lift.hdf5); overwritten if it exists."
+    ),
+    seed: int = typer.Option(
+        0, "--seed", help="Seed of the run: episode i's initial placement depends only on (seed, i)."
+    ),
+    noise: float = typer.Option(
+        0.05,
+        "--noise",
+        min=0.0,
+        help="Std of Gaussian noise added to the executed arm actions (units of the [-1, 1] action; "
+        "1 = 5 cm or 0.5 rad per step). The clean action is recorded, so demos show recoveries. 0: none.",
+    ),
+    jitter: float = typer.Option(
+        0.5,
+        "--jitter",
+        min=0.0,
+        max=1.0,
+        help="Per-episode waypoint variation in [0, 1]: grasp point up to ~4 mm, heights up to ~2 cm, "
+        "speed up to 20% at 1. 0: one fixed plan per placement.",
+    ),
+    max_steps: int | None = typer.Option(
+        None, "--max-steps", min=1, help="Step cap per episode at 20 Hz (default: the task's own cap)."
+    ),
+    valid_fraction: float = typer.Option(
+        0.1, "--valid-fraction", min=0.0, max=0.99, help="Fraction of kept demos listed in mask/valid."
+    ),
+) -> None:
+    """Run a scripted demonstrator and write the successful episodes as a robomimic HDF5 file.
+
+    The file has data/demo_i/{obs/<key>, actions, rewards, dones, states}, the env_args needed to
+    rebuild the environment, and mask/train and mask/valid. Example:
+
+        sdp demos generate --task lift --episodes 100 --out lift.hdf5
+    """
+    import logging
+    import time
+
+    # robosuite warns at import about optional extras (private macros, robosuite_models, mink)
+    # that this command does not use; keep its errors only
+    logging.getLogger("robosuite_logs").addFilter(lambda record: record.levelno >= logging.ERROR)
+
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from sdp.data.robomimic import write_demos
+    from sdp.sim.envs import TASKS
+    from sdp.sim.scripted import collect_demos
+
+    console = Console()
+    if task not in TASK_NAMES:
+        raise typer.BadParameter(
+            f"unknown task {task!r}: expected one of {', '.join(TASK_NAMES)}", param_hint="--task"
+        )
+    t0 = time.perf_counter()
+    with Progress(
+        TextColumn(f"[bold]{task}[/bold]"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("kept {task.fields[kept]}"),
+        TimeRemainingColumn(),
+        console=console,
+        transient=False,
+    ) as bar:
+        job = bar.add_task("episodes", total=episodes, kept=0)
+
+        def progress(done: int, total: int, kept: int) -> None:
+            bar.update(job, completed=done, kept=kept)
+
+        demos, stats = collect_demos(
+            task, episodes, seed=seed, noise=noise, jitter=jitter, max_steps=max_steps, progress=progress
+        )
+    if not demos.episodes:
+        console.print(f"[red]no successful episode out of {stats.attempted}; nothing written[/red]")
+        raise typer.Exit(code=1)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_demos(out, demos, valid_fraction=valid_fraction, seed=seed)
+    wall = time.perf_counter() - t0
+    cap = max_steps or TASKS[task].max_steps
+    console.print(
+        f"kept {stats.kept}/{stats.attempted} episodes (success rate {100 * stats.success_rate:.1f}%), "
+        f"mean length {stats.mean_length:.1f} steps (cap {cap}), {demos.n_samples} samples, "
+        f"wall time {wall:.1f} s -> {out}"
+    )

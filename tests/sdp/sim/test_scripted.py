@@ -1,0 +1,113 @@
+import numpy as np
+import pytest
+
+from sdp.sim.envs import episode_seed, make_env
+from sdp.sim.scripted import (
+    SCRIPTS,
+    collect_demos,
+    gripper_yaw,
+    make_scripted_policy,
+    mat_to_rotvec,
+    quat_to_mat,
+    rot_z,
+    wrap,
+    yaw_of,
+)
+
+
+def _rotvec_to_mat(v):
+    a = np.linalg.norm(v)
+    if a < 1e-12:
+        return np.eye(3)
+    k = v / a
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(a) * kx + (1 - np.cos(a)) * kx @ kx
+
+
+def test_rotation_helpers_round_trip():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        v = rng.normal(size=3)
+        v *= rng.uniform(0, np.pi - 1e-3) / np.linalg.norm(v)
+        np.testing.assert_allclose(mat_to_rotvec(_rotvec_to_mat(v)), v, atol=1e-7)
+    half_turn = mat_to_rotvec(rot_z(np.pi))
+    assert np.linalg.norm(half_turn) == pytest.approx(np.pi) and abs(half_turn[2]) == pytest.approx(np.pi)
+    # quaternion (x, y, z, w) of a 30 degree turn about z
+    q = np.array([0.0, 0.0, np.sin(np.pi / 12), np.cos(np.pi / 12)])
+    np.testing.assert_allclose(quat_to_mat(q), rot_z(np.pi / 6), atol=1e-12)
+    assert yaw_of(q) == pytest.approx(np.pi / 6)
+    assert wrap(3 * np.pi / 2) == pytest.approx(-np.pi / 2)
+    assert wrap(0.9 * np.pi / 2, np.pi / 2) == pytest.approx(-0.1 * np.pi / 2)
+
+
+def test_gripper_starts_pointing_down_with_fingers_along_y():
+    env = make_env("lift", seed=0)
+    try:
+        obs = env.reset(0)
+        assert abs(gripper_yaw(obs["robot0_eef_quat_site"])) < 0.1
+        z_axis = quat_to_mat(obs["robot0_eef_quat_site"])[:, 2]
+        assert z_axis[2] < -0.95
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("task", sorted(SCRIPTS))
+def test_demonstrator_succeeds_on_a_few_episodes(task):
+    # the 50-episode numbers are in benchmarks/demonstrators.py; here a handful with a loose bound
+    demos, stats = collect_demos(task, 3, seed=11)
+    assert stats.attempted == 3 and stats.kept >= 2
+    ep = demos.episodes[0]
+    assert ep.rewards[-1] == 1.0 and ep.dones[-1] == 1 and ep.rewards[:-1].sum() == 0
+    assert ep.actions.shape == (len(ep), 7) and ep.actions.dtype == np.float32
+    assert np.all(np.abs(ep.actions) <= 1.0)
+    assert ep.states.shape[0] == len(ep)
+    assert "object" in ep.obs and "object-state" not in ep.obs
+    assert demos.env_args["env_kwargs"]["controller_configs"]["type"] == "BASIC"
+
+
+def test_noise_is_executed_but_the_clean_action_is_recorded():
+    clean, _ = collect_demos("lift", 1, seed=4)
+    noisy, _ = collect_demos("lift", 1, seed=4, noise=0.2)
+    a, b = clean.episodes[0], noisy.episodes[0]
+    # same start, different trajectory
+    np.testing.assert_array_equal(a.states[0], b.states[0])
+    assert len(a) != len(b) or not np.allclose(a.obs["robot0_eef_pos"], b.obs["robot0_eef_pos"])
+    # the recorded actions are exactly what the demonstrator asks for, given what it saw
+    policy = make_scripted_policy("lift")
+    policy.reset(seed=episode_seed(4, 0))
+    for t in range(len(b)):
+        frame = {k: v[t].astype(np.float64) for k, v in b.obs.items()}
+        np.testing.assert_allclose(policy.act(frame), b.actions[t], atol=1e-4)
+
+
+def test_jitter_varies_the_plan_deterministically():
+    p1 = make_scripted_policy("can", jitter=1.0)
+    p1.reset(seed=1)
+    j1 = dict(p1.jit)
+    p1.reset(seed=2)
+    assert not np.allclose(j1["grasp_xy"], p1.jit["grasp_xy"])
+    p2 = make_scripted_policy("can", jitter=1.0)
+    p2.reset(seed=1)
+    np.testing.assert_array_equal(p2.jit["grasp_xy"], j1["grasp_xy"])
+    p0 = make_scripted_policy("can")
+    assert np.all(p0.jit["grasp_xy"] == 0) and p0.jit["speed"] == 1.0
+    with pytest.raises(ValueError):
+        make_scripted_policy("can", jitter=2.0)
+    with pytest.raises(ValueError, match="no scripted demonstrator"):
+        make_scripted_policy("wipe")
+
+
+def test_policy_interface_returns_a_chunk_and_traces_its_phase():
+    policy = make_scripted_policy("stack")
+    assert policy.n_obs_steps == 1
+    env = make_env("stack", seed=0)
+    try:
+        obs = env.reset(0)
+        history = {k: np.stack([v, v]).astype(np.float32) for k, v in obs.items()}  # (To=2, D)
+        chunk = policy(history)
+        assert chunk.shape == (1, 7)
+        assert policy.trace(history) == {"phase": "approach"}
+        policy.reset()
+        assert policy.phase == "approach" and policy.steps == 0
+    finally:
+        env.close()
