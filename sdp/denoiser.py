@@ -1,0 +1,100 @@
+"""Diffusion Policy's transformer denoiser, with an MoE layer in place of every feed-forward block.
+
+Action tokens go through causal self-attention; the memory they cross-attend to is
+[diffusion-time token, observation tokens]. Each task has its own observation encoder (the input
+projection), so tasks may observe different things. Everything else here is the shared trunk.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from sdp.config import ModelConfig, TaskSpec
+from sdp.moe import MoELayer, RoutingRecord
+from sdp.nn import Attention, Linear, SinusoidalPosEmb
+
+
+class DecoderBlock(nn.Module):
+    """Pre-norm block: causal self-attention, cross-attention to the memory, then MoE."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        d = cfg.n_emb
+        self.ln1, self.ln2, self.ln3 = nn.LayerNorm(d), nn.LayerNorm(d), nn.LayerNorm(d)
+        self.self_attn = Attention(d, cfg.n_head, cfg.p_drop)
+        self.cross_attn = Attention(d, cfg.n_head, cfg.p_drop)
+        self.moe = MoELayer(d, cfg.expert_hidden, cfg.top_k, cfg.renormalize_gates)
+        self.drop = nn.Dropout(cfg.p_drop)
+
+    def forward(
+        self,
+        x: Tensor,
+        mem: Tensor,
+        task: str,
+        self_mask: Tensor,
+        mem_mask: Tensor,
+        aux: list[Tensor] | None,
+        record: RoutingRecord | None,
+    ) -> Tensor:
+        h = self.ln1(x)
+        x = x + self.drop(self.self_attn(h, h, self_mask))
+        x = x + self.drop(self.cross_attn(self.ln2(x), mem, mem_mask))
+        x = x + self.drop(self.moe(self.ln3(x), task, aux, record))
+        return x
+
+
+class Denoiser(nn.Module):
+    """epsilon_theta(noisy action chunk, diffusion step, observation history, task)."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        d, H, To = cfg.n_emb, cfg.horizon, cfg.n_obs_steps
+        # shared trunk
+        self.input_emb = Linear(cfg.action_dim, d)
+        self.pos_emb = nn.Parameter(torch.randn(1, H, d) * 0.02)
+        self.time_emb = SinusoidalPosEmb(d)
+        self.cond_pos_emb = nn.Parameter(torch.randn(1, 1 + To, d) * 0.02)
+        self.cond_encoder = nn.Sequential(Linear(d, 4 * d), nn.Mish(), Linear(4 * d, d))
+        self.blocks = nn.ModuleList(DecoderBlock(cfg) for _ in range(cfg.n_layer))
+        self.ln_f = nn.LayerNorm(d)
+        self.head = Linear(d, cfg.action_dim)
+        self.drop = nn.Dropout(cfg.p_drop)
+        # per task: the observation encoder
+        self.obs_encoders = nn.ModuleDict()
+        # attention masks (True = may attend); not parameters, not saved
+        t = torch.arange(H)[:, None]
+        self.register_buffer("self_mask", t >= torch.arange(H)[None, :], persistent=False)  # (H, H)
+        self.register_buffer(
+            "mem_mask", t >= torch.arange(1 + To)[None, :] - 1, persistent=False
+        )  # (H, 1+To)
+
+    @property
+    def moe_layers(self) -> list[MoELayer]:
+        return [b.moe for b in self.blocks]
+
+    def add_obs_encoder(self, spec: TaskSpec) -> Linear:
+        enc = Linear(spec.obs_dim, self.cfg.n_emb)
+        self.obs_encoders[spec.name] = enc
+        return enc
+
+    def forward(
+        self,
+        sample: Tensor,
+        timestep: Tensor,
+        obs: Tensor,
+        task: str,
+        aux: list[Tensor] | None = None,
+        record: RoutingRecord | None = None,
+    ) -> Tensor:
+        """sample (B, H, Da), timestep (B,), obs (B, To, Do) normalised -> predicted noise (B, H, Da)."""
+        x = self.drop(self.input_emb(sample) + self.pos_emb)  # (B, H, d)
+        t_tok = self.time_emb(timestep).unsqueeze(1).to(x.dtype)  # (B, 1, d)
+        o_tok = self.obs_encoders[task](obs)  # (B, To, d)
+        mem = self.cond_encoder(
+            self.drop(torch.cat([t_tok, o_tok], dim=1) + self.cond_pos_emb)
+        )  # (B, 1+To, d)
+        for block in self.blocks:
+            x = block(x, mem, task, self.self_mask, self.mem_mask, aux, record)
+        return self.head(self.ln_f(x))  # (B, H, Da)

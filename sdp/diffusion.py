@@ -1,0 +1,61 @@
+"""DDPM training noise and DDIM sampling (epsilon prediction, clipped x0), as Diffusion Policy uses.
+
+This reimplements the two formulas we need from diffusers' DDPMScheduler/DDIMScheduler
+(`squaredcos_cap_v2`, `set_alpha_to_one=True`, `steps_offset=0`, eta=0) instead of calling them:
+diffusers' schedulers keep `set_timesteps` state on the instance, so one instance cannot serve
+concurrent requests, and each `step` call cost about 60 us of Python overhead per denoising step in
+our measurement (benchmarks/moe_dispatch.py prints it). tests/sdp/test_diffusion.py checks that both
+agree with diffusers to 1e-6.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+
+def make_betas(num_train_timesteps: int, schedule: str = "squaredcos_cap_v2") -> Tensor:
+    if schedule == "linear":
+        return torch.linspace(1e-4, 0.02, num_train_timesteps, dtype=torch.float32)
+    if schedule != "squaredcos_cap_v2":
+        raise ValueError(f"unknown beta schedule {schedule!r}")
+
+    def alpha_bar(t: float) -> float:
+        return math.cos((t + 0.008) / 1.008 * math.pi / 2) ** 2
+
+    T = num_train_timesteps
+    betas = [min(1 - alpha_bar((i + 1) / T) / alpha_bar(i / T), 0.999) for i in range(T)]
+    return torch.tensor(betas, dtype=torch.float32)
+
+
+class NoiseSchedule:
+    """Stateless DDPM/DDIM arithmetic over a fixed beta schedule. Safe to share across threads."""
+
+    def __init__(
+        self, num_train_timesteps: int = 100, schedule: str = "squaredcos_cap_v2", clip_sample: bool = True
+    ):
+        self.T = num_train_timesteps
+        self.clip_sample = clip_sample
+        self.alphas_cumprod = torch.cumprod(1.0 - make_betas(num_train_timesteps, schedule), dim=0)  # (T,)
+
+    def add_noise(self, x0: Tensor, noise: Tensor, t: Tensor) -> Tensor:
+        """Forward process q(x_t | x_0): x0, noise (B, ...), t (B,) integer steps."""
+        ac = self.alphas_cumprod.to(x0.device)[t].to(x0.dtype)  # (B,)
+        shape = (-1,) + (1,) * (x0.dim() - 1)
+        return ac.sqrt().view(shape) * x0 + (1 - ac).sqrt().view(shape) * noise
+
+    def ddim_timesteps(self, num_inference_steps: int) -> list[int]:
+        step = self.T // num_inference_steps
+        return [i * step for i in range(num_inference_steps)][::-1]
+
+    def ddim_step(self, eps: Tensor, t: int, x: Tensor, num_inference_steps: int) -> Tensor:
+        """One deterministic DDIM step (eta = 0) from x_t to x_{t - T/S}."""
+        prev = t - self.T // num_inference_steps
+        ac_t = float(self.alphas_cumprod[t])
+        ac_prev = float(self.alphas_cumprod[prev]) if prev >= 0 else 1.0
+        x0 = (x - math.sqrt(1 - ac_t) * eps) / math.sqrt(ac_t)
+        if self.clip_sample:
+            x0 = x0.clamp(-1.0, 1.0)
+        return math.sqrt(ac_prev) * x0 + math.sqrt(1 - ac_prev) * eps

@@ -1,0 +1,227 @@
+"""Mixture-of-Experts layer with task-specific routers and sparse dispatch (paper eq. 2).
+
+- An expert is an MLP d -> h -> d with GELU. The experts that one stage adds to a layer are stored
+  stacked in an `ExpertBank`, so a bank runs as one grouped matmul.
+- A `Router` belongs to one task and one layer. Its candidate experts are fixed when it is made
+  (the banks that existed then, plus the stage's own bank), so later stages never change it.
+- scores = softmax(x W) over the candidates; the top-K are evaluated. Gates: the paper's eq. 2 uses
+  the raw top-K softmax scores. We renormalise them to sum to 1 (as Switch/Mixtral do) by default,
+  because with raw scores the output scale shrinks as a transfer router's candidate set grows
+  (8 -> 16 -> 24 candidates), which we saw slow down router-only transfer. `renormalize_gates=False`
+  gives eq. 2 exactly.
+- Dispatch is sparse: each token is copied to K expert rows, rows are grouped by expert, and each
+  bank computes only the rows routed to it. Work per token is K expert evaluations, whatever the pool.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from sdp.nn import addmm_rows
+
+
+class ExpertBank(nn.Module):
+    """The experts one stage added to one layer, stacked: w1 (E, d, h), w2 (E, h, d)."""
+
+    def __init__(self, ids: list[int], d: int, h: int):
+        super().__init__()
+        if not ids:
+            raise ValueError("an expert bank needs at least one expert id")
+        self.ids = [int(i) for i in ids]
+        E = len(self.ids)
+        self.w1 = nn.Parameter(torch.randn(E, d, h) * 0.02)
+        self.b1 = nn.Parameter(torch.zeros(E, h))
+        self.w2 = nn.Parameter(torch.randn(E, h, d) * 0.02)
+        self.b2 = nn.Parameter(torch.zeros(E, d))
+
+    def expert_tensors(self, i: int) -> dict[str, Tensor]:
+        """The weights of the bank's i-th expert, as standalone tensors."""
+        return {n: getattr(self, n)[i].detach().clone() for n in ("w1", "b1", "w2", "b2")}
+
+    @classmethod
+    def from_experts(cls, ids: list[int], experts: list[dict[str, Tensor]]) -> ExpertBank:
+        d, h = experts[0]["w1"].shape
+        bank = cls(ids, d, h)
+        with torch.no_grad():
+            for n in ("w1", "b1", "w2", "b2"):
+                getattr(bank, n).copy_(torch.stack([e[n] for e in experts]))
+        return bank
+
+    def extra_repr(self) -> str:
+        return f"ids={self.ids[0]}..{self.ids[-1]}, w1={tuple(self.w1.shape)}"
+
+
+class Router(nn.Module):
+    """A task's router in one layer: logits = x @ weight over a fixed list of candidate experts.
+
+    `usage` holds p(E | this task) over the candidates (mean router probability over the task's
+    tokens), stored with the router so that a later stage's MI loss still sees it when the task's
+    data is gone. `frequency` holds the top-K selection frequency, for the dashboard.
+    """
+
+    def __init__(self, d: int, candidates: list[int]):
+        super().__init__()
+        self.candidates = [int(c) for c in candidates]
+        C = len(self.candidates)
+        self.weight = nn.Parameter(torch.randn(d, C) * 0.02)
+        self.register_buffer("usage", torch.full((C,), 1.0 / C))
+        self.register_buffer("frequency", torch.zeros(C))
+
+
+@dataclass
+class DispatchCounter:
+    """Counts the expert rows actually computed (the work), for tests and benchmarks."""
+
+    tokens: int = 0
+    routed_rows: int = 0  # token -> expert assignments (N * K)
+    computed_rows: int = 0  # rows the expert matmuls ran on (routed rows + row-invariance padding)
+
+    def reset(self) -> None:
+        self.tokens = self.routed_rows = self.computed_rows = 0
+
+
+@dataclass
+class RoutingRecord:
+    """Filled by MoELayer.forward when asked for: per-token routing, detached."""
+
+    probs: list[Tensor] = field(default_factory=list)  # per call: (N, C) softmax scores
+    choices: list[Tensor] = field(default_factory=list)  # per call: (N, K) candidate indices
+
+
+COUNTER = DispatchCounter()
+
+
+class MoELayer(nn.Module):
+    """A pool of expert banks plus one router per task."""
+
+    def __init__(self, d: int, h: int, top_k: int, renormalize_gates: bool = True):
+        super().__init__()
+        self.d, self.h, self.top_k, self.renormalize = d, h, top_k, renormalize_gates
+        self.banks = nn.ModuleList()
+        self.routers = nn.ModuleDict()
+        self._plans: dict[str, list[tuple[int, int, int]]] = {}
+
+    # -- structure -------------------------------------------------------------------------------
+    def expert_ids(self) -> list[int]:
+        return [i for b in self.banks for i in b.ids]
+
+    def add_bank(self, ids: list[int], bank: ExpertBank | None = None) -> ExpertBank:
+        clash = set(ids) & set(self.expert_ids())
+        if clash:
+            raise ValueError(f"expert ids {sorted(clash)} already exist in this layer")
+        bank = bank if bank is not None else ExpertBank(ids, self.d, self.h)
+        # Pool order is id order, whatever order stages finish in (the registry hands out ids).
+        pos = sum(1 for b in self.banks if b.ids[0] < bank.ids[0])
+        self.banks.insert(pos, bank)
+        self._plans.clear()
+        return bank
+
+    def bank_of(self, expert_id: int) -> ExpertBank:
+        for b in self.banks:
+            if expert_id in b.ids:
+                return b
+        raise KeyError(f"no expert {expert_id} in this layer")
+
+    def add_router(self, task: str, candidates: list[int], router: Router | None = None) -> Router:
+        self._check_candidates(candidates)
+        if len(candidates) < self.top_k:
+            raise ValueError(f"a router needs at least top_k={self.top_k} candidates, got {len(candidates)}")
+        router = router if router is not None else Router(self.d, candidates)
+        self.routers[task] = router
+        self._plans.pop(task, None)
+        return router
+
+    def _check_candidates(self, candidates: list[int]) -> None:
+        """Candidates must be whole banks, in pool order (so each bank's rows are contiguous)."""
+        expected = [i for b in self.banks if b.ids[0] in set(candidates) for i in b.ids]
+        if list(candidates) != expected:
+            raise ValueError(f"router candidates {candidates} must be whole expert banks in pool order")
+
+    def _plan(self, task: str) -> list[tuple[int, int, int]]:
+        """(bank index, first candidate index, end candidate index) for each bank the router uses."""
+        plan = self._plans.get(task)
+        if plan is None:
+            cands = self.routers[task].candidates
+            pos = {c: i for i, c in enumerate(cands)}
+            plan = [
+                (bi, pos[b.ids[0]], pos[b.ids[0]] + len(b.ids))
+                for bi, b in enumerate(self.banks)
+                if b.ids[0] in pos
+            ]
+            self._plans[task] = plan
+        return plan
+
+    # -- compute ---------------------------------------------------------------------------------
+    def forward(
+        self,
+        x: Tensor,
+        task: str,
+        aux: list[Tensor] | None = None,
+        record: RoutingRecord | None = None,
+    ) -> Tensor:
+        """x (B, T, d) -> (B, T, d). `aux` receives the differentiable mean router probabilities
+        (C,) for the MI loss; `record` receives detached per-token routing. Both are optional."""
+        B, T, d = x.shape
+        router = self.routers[task]
+        xf = x.reshape(B * T, d)  # (N, d)
+        probs = addmm_rows(xf, router.weight).float().softmax(-1)  # (N, C)
+        gate, idx = probs.topk(self.top_k, dim=-1)  # (N, K)
+        if self.renormalize:
+            gate = gate / gate.sum(-1, keepdim=True)
+        if aux is not None:
+            aux.append(probs.mean(0))
+        if record is not None:
+            record.probs.append(probs.detach())
+            record.choices.append(idx.detach())
+        y = self._dispatch(xf, idx, gate.to(xf.dtype), task)  # (N, d)
+        return y.view(B, T, d)
+
+    def _dispatch(self, xf: Tensor, idx: Tensor, gate: Tensor, task: str) -> Tensor:
+        N, d = xf.shape
+        K = idx.shape[1]
+        C = len(self.routers[task].candidates)
+        flat = idx.reshape(-1)  # (N*K,) candidate index of each routed row
+        order = flat.argsort(stable=True)  # routed rows grouped by expert
+        sorted_e = flat[order]
+        counts = torch.bincount(flat, minlength=C)  # (C,)
+        # A group of one row would run as GEMV, whose rounding differs from GEMM: pad it to two rows
+        # so that a token's result never depends on what else is in the batch (see sdp/nn.py).
+        padded = counts + (counts == 1).to(counts.dtype)
+        pad_end = padded.cumsum(0)
+        start = counts.cumsum(0) - counts
+        ar = torch.arange(N * K, device=xf.device)
+        dest = (pad_end - padded)[sorted_e] + ar - start[sorted_e]  # buffer row of each sorted routed row
+        total = int(pad_end[-1])
+        # Gathers, not scatters, on the float data: index_select's backward is a fast index_add.
+        src = torch.full((total,), N, dtype=torch.long, device=xf.device)  # N = the zero row
+        src[dest] = order // K  # token feeding each buffer row
+        buf = torch.cat([xf, xf.new_zeros(1, d)]).index_select(0, src)  # (total, d)
+        dev = xf.device.type
+        # grouped_mm is not covered by autocast: under autocast, run the experts in its dtype too.
+        dt = torch.get_autocast_dtype(dev) if torch.is_autocast_enabled(dev) else xf.dtype
+        buf = buf.to(dt)
+        outs = []
+        for bi, c0, c1 in self._plan(task):
+            bank = self.banks[bi]
+            r0 = int(pad_end[c0 - 1]) if c0 > 0 else 0
+            r1 = int(pad_end[c1 - 1])
+            offs = (pad_end[c0:c1] - r0).to(torch.int32)  # (E_bank,) group ends within the segment
+            rows = torch.repeat_interleave(torch.arange(c1 - c0, device=xf.device), padded[c0:c1])
+            seg = buf[r0:r1]
+            hdn = F.grouped_mm(seg, bank.w1.to(dt), offs=offs) + bank.b1.index_select(0, rows).to(
+                dt
+            )  # (rows, h)
+            hdn = F.grouped_mm(F.gelu(hdn), bank.w2.to(dt), offs=offs)  # (rows, d)
+            outs.append(hdn.to(xf.dtype) + bank.b2.index_select(0, rows))
+        out = outs[0] if len(outs) == 1 else torch.cat(outs)  # (total, d)
+        COUNTER.tokens += N
+        COUNTER.routed_rows += N * K
+        COUNTER.computed_rows += total
+        row_of = torch.empty_like(dest)
+        row_of[order] = dest  # buffer row of each (token, k), in token order
+        y_rows = out.index_select(0, row_of)  # (N*K, d)
+        return (y_rows.view(N, K, d) * gate.unsqueeze(-1)).sum(1)  # (N, d)

@@ -1,0 +1,127 @@
+"""Stages: how a task joins the policy, and what trains.
+
+| stage     | trainable                                                | frozen                                  |
+|-----------|----------------------------------------------------------|-----------------------------------------|
+| base      | everything (one task, or several at once: multitask)     | -                                       |
+| continual | k new experts per layer, the task's router + obs encoder | trunk, existing experts, other routers  |
+| transfer  | the task's router + obs encoder                          | trunk and every expert                  |
+| fft       | everything (baseline: fine-tune all on the new task)     | -                                       |
+
+A router's candidates are the banks that exist when it is made, plus its stage's own bank, so no
+later stage can change an older task's actions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import Enum
+
+import torch
+
+from sdp.config import TaskSpec
+from sdp.normalizer import Normalizer
+from sdp.policy import SparseDiffusionPolicy
+
+
+class Stage(str, Enum):
+    BASE = "base"
+    CONTINUAL = "continual"
+    TRANSFER = "transfer"
+    FFT = "fft"
+
+
+@dataclass
+class StagePlan:
+    """What a stage added: the tasks it trains and the expert ids of its new bank (same in every layer)."""
+
+    stage: Stage
+    tasks: list[str]
+    new_expert_ids: list[int] = field(default_factory=list)
+
+
+def next_expert_ids(policy: SparseDiffusionPolicy, n: int) -> list[int]:
+    used = {i for layer in policy.moe_layers for i in layer.expert_ids()}
+    start = max(used) + 1 if used else 0
+    return list(range(start, start + n))
+
+
+def add_task(
+    policy: SparseDiffusionPolicy,
+    specs: TaskSpec | list[TaskSpec],
+    stage: Stage | str,
+    normalizers: dict[str, Normalizer],
+    new_expert_ids: list[int] | None = None,
+    seed: int = 0,
+    replace: bool = False,
+) -> StagePlan:
+    """Add task(s) to the policy for a stage, and set `requires_grad` to match the stage table.
+
+    `new_expert_ids` lets a registry hand out ids so that concurrent stages never collide.
+    `replace=True` makes a new version of an existing task (new router, obs encoder, normalizer).
+    """
+    stage = Stage(stage)
+    specs = [specs] if isinstance(specs, TaskSpec) else list(specs)
+    names = [s.name for s in specs]
+    if len(set(names)) != len(names):
+        raise ValueError(f"task names repeat: {names}")
+    if stage is Stage.BASE:
+        if policy.tasks:
+            raise ValueError(f"a base stage needs an empty policy; it has {sorted(policy.tasks)}")
+    else:
+        if len(specs) != 1:
+            raise ValueError(f"a {stage.value} stage adds exactly one task, got {names}")
+        if not policy.tasks:
+            raise ValueError(f"a {stage.value} stage needs existing experts; run a base stage first")
+        if names[0] in policy.tasks and not replace:
+            raise ValueError(f"task {names[0]!r} exists; pass replace=True for a new version")
+    cfg = policy.cfg
+    n_new = {Stage.BASE: cfg.n_experts, Stage.CONTINUAL: cfg.n_new_experts, Stage.FFT: cfg.n_new_experts}.get(
+        stage, 0
+    )
+    if new_expert_ids is None:
+        new_expert_ids = next_expert_ids(policy, n_new)
+    if len(new_expert_ids) != n_new:
+        raise ValueError(
+            f"a {stage.value} stage adds {n_new} experts per layer, got {len(new_expert_ids)} ids"
+        )
+
+    device = next(policy.parameters()).device
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        for spec in specs:
+            if spec.name in policy.tasks:
+                _drop_task(policy, spec.name)
+            policy.register_task(spec, normalizers[spec.name])
+        for layer in policy.moe_layers:
+            if new_expert_ids:
+                layer.add_bank(new_expert_ids)
+            cands = layer.expert_ids()  # every bank that exists now, including the new one
+            for spec in specs:
+                layer.add_router(spec.name, cands)
+    policy.to(device)
+    _set_trainable(policy, stage, names, list(new_expert_ids))
+    return StagePlan(stage=stage, tasks=names, new_expert_ids=list(new_expert_ids))
+
+
+def _drop_task(policy: SparseDiffusionPolicy, task: str) -> None:
+    for layer in policy.moe_layers:
+        del layer.routers[task]
+        layer._plans.pop(task, None)
+    del policy.denoiser.obs_encoders[task]
+    del policy.normalizers[task]
+    del policy.tasks[task]
+
+
+def _set_trainable(policy: SparseDiffusionPolicy, stage: Stage, tasks: list[str], new_ids: list[int]) -> None:
+    everything = stage in (Stage.BASE, Stage.FFT)
+    for p in policy.parameters():
+        p.requires_grad_(everything)
+    if everything:
+        return
+    for task in tasks:
+        for m in policy.task_modules(task):
+            for p in m.parameters():
+                p.requires_grad_(True)
+    if stage is Stage.CONTINUAL:
+        for layer in policy.moe_layers:
+            layer.bank_of(new_ids[0]).requires_grad_(True)

@@ -1,0 +1,197 @@
+"""Training loop: AdamW, cosine schedule with warmup, EMA of the trainable parameters.
+
+Only parameters with `requires_grad` are optimised and averaged, so frozen parts (the trunk and old
+experts in a continual stage) stay bit-identical. Multitask runs sample tasks round-robin, one task
+per step.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from contextlib import AbstractContextManager, nullcontext
+from dataclasses import dataclass, field
+
+import torch
+from torch import nn
+
+from sdp.config import TrainConfig
+from sdp.data.dataset import WindowDataset
+from sdp.policy import SparseDiffusionPolicy
+
+
+class Cancelled(Exception):
+    """Raised between steps when the cancel check says so. The policy is left as it was mid-run."""
+
+
+@dataclass
+class Progress:
+    step: int
+    total_steps: int
+    loss: float
+    lr: float
+    samples_per_s: float
+    eta_s: float
+    task: str
+    parts: dict[str, float] = field(default_factory=dict)  # e.g. {"bc": ..., "mi": ...}
+
+
+@dataclass
+class TrainResult:
+    steps: int
+    wall_s: float
+    samples_per_s: float
+    final_loss: float
+    history: list[tuple[int, float]]  # (step, mean loss since the previous report)
+    val_loss: dict[str, float]  # per task, BC loss on held-out windows (EMA weights)
+
+
+def select_device(name: str = "auto") -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def autocast_context(device: torch.device, enabled: bool) -> AbstractContextManager:
+    """bf16 autocast where it pays: CUDA, or a CPU with AMX/AVX512-BF16 (else plain fp32)."""
+    if not enabled:
+        return nullcontext()
+    if device.type == "cpu" and torch.backends.cpu.get_cpu_capability() not in ("AVX512", "AMX"):
+        return nullcontext()
+    return torch.autocast(device.type, dtype=torch.bfloat16)
+
+
+def param_groups(params: list[tuple[str, nn.Parameter]], weight_decay: float) -> list[dict]:
+    """Decay matrices (linear and expert weights); not biases, norms, embeddings or routers."""
+    decay, no_decay = [], []
+    for name, p in params:
+        is_matrix = p.dim() >= 2 and not name.endswith("pos_emb") and ".routers." not in name
+        (decay if is_matrix else no_decay).append(p)
+    return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+
+
+def cosine_lr(step: int, total: int, warmup: int) -> float:
+    if step < warmup:
+        return (step + 1) / warmup
+    progress = (step - warmup) / max(1, total - warmup)
+    return 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
+
+
+class EMA:
+    """Exponential moving average of a list of parameters, warmed up as min(decay, (1+s)/(10+s))."""
+
+    def __init__(self, params: list[nn.Parameter], decay: float):
+        self.params, self.decay = params, decay
+        self.shadow = [p.detach().clone() for p in params]
+        self.steps = 0
+
+    @torch.no_grad()
+    def update(self) -> None:
+        self.steps += 1
+        d = min(self.decay, (1 + self.steps) / (10 + self.steps))
+        torch._foreach_lerp_(self.shadow, [p.detach() for p in self.params], 1 - d)
+
+    @torch.no_grad()
+    def copy_to_params(self) -> None:
+        for s, p in zip(self.shadow, self.params):
+            p.copy_(s)
+
+
+def train(
+    policy: SparseDiffusionPolicy,
+    datasets: dict[str, WindowDataset],
+    cfg: TrainConfig,
+    progress: Callable[[Progress], None] | None = None,
+    should_cancel: Callable[[], bool] | None = None,
+    val_datasets: dict[str, WindowDataset] | None = None,
+) -> TrainResult:
+    """Train the policy's trainable parameters on `datasets` (task -> windows). EMA weights at the end."""
+    if not datasets:
+        raise ValueError("train() needs at least one task's dataset")
+    if cfg.num_threads:
+        torch.set_num_threads(cfg.num_threads)
+    device = select_device(cfg.device)
+    policy.to(device).train()
+    named = [(n, p) for n, p in policy.named_parameters() if p.requires_grad]
+    if not named:
+        raise ValueError("nothing to train: no parameter has requires_grad")
+    torch.manual_seed(cfg.seed)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    noise_gen = torch.Generator(device=device).manual_seed(cfg.seed + 1)
+    opt = torch.optim.AdamW(param_groups(named, cfg.weight_decay), lr=cfg.lr, betas=cfg.betas)
+    tasks = list(datasets)
+    steps = cfg.steps
+    if cfg.epochs is not None:
+        steps = max(1, math.ceil(cfg.epochs * sum(len(d) for d in datasets.values()) / cfg.batch_size))
+    warmup = min(cfg.warmup_steps, max(1, steps // 10))
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: cosine_lr(s, steps, warmup))
+    params = [p for _, p in named]
+    ema = EMA(params, cfg.ema_decay) if cfg.ema_decay > 0 else None
+    history: list[tuple[int, float]] = []
+    t0 = time.perf_counter()
+    window_loss, window_n, parts = 0.0, 0, {}
+    last = float("nan")
+    for step in range(steps):
+        if should_cancel is not None and should_cancel():
+            raise Cancelled(f"cancelled at step {step} of {steps}")
+        task = tasks[step % len(tasks)]
+        batch = _to_device(datasets[task].sample(cfg.batch_size, gen), device)
+        with autocast_context(device, cfg.bf16):
+            loss, parts = policy.compute_loss(batch, task, generator=noise_gen)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if cfg.grad_clip > 0:
+            nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+        opt.step()
+        sched.step()
+        if ema is not None:
+            ema.update()
+        last = float(loss.detach())
+        if not math.isfinite(last):
+            raise FloatingPointError(f"loss became {last} at step {step} (task {task!r}); lower the lr")
+        window_loss += last
+        window_n += 1
+        done = step + 1
+        if done % cfg.progress_every == 0 or done == steps:
+            history.append((done, window_loss / window_n))
+            if progress is not None:
+                el = time.perf_counter() - t0
+                sps = done * cfg.batch_size / el
+                progress(
+                    Progress(
+                        step=done,
+                        total_steps=steps,
+                        loss=window_loss / window_n,
+                        lr=sched.get_last_lr()[0],
+                        samples_per_s=sps,
+                        eta_s=(steps - done) * cfg.batch_size / sps,
+                        task=task,
+                        parts=dict(parts),
+                    )
+                )
+            window_loss, window_n = 0.0, 0
+    wall = time.perf_counter() - t0
+    if ema is not None:
+        ema.copy_to_params()
+    policy.eval()
+    val = {t: validation_loss(policy, d, cfg.seed) for t, d in (val_datasets or {}).items() if len(d)}
+    return TrainResult(steps, wall, steps * cfg.batch_size / wall, last, history, val)
+
+
+def _to_device(batch: dict, device: torch.device) -> dict:
+    if device.type == "cpu":
+        return batch
+    return {"obs": {k: v.to(device) for k, v in batch["obs"].items()}, "action": batch["action"].to(device)}
+
+
+@torch.no_grad()
+def validation_loss(policy: SparseDiffusionPolicy, ds: WindowDataset, seed: int, n: int = 512) -> float:
+    """Mean BC loss on up to n fixed windows, with fixed noise and timesteps."""
+    device = next(policy.parameters()).device
+    gen = torch.Generator().manual_seed(seed + 12345)
+    idx = torch.randperm(len(ds), generator=gen)[:n]
+    batch = _to_device(ds.get(idx), device)
+    gen_noise = torch.Generator(device=device).manual_seed(seed)
+    loss, _ = policy.compute_loss(batch, ds.spec.name, generator=gen_noise, with_mi=False)
+    return float(loss)

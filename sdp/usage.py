@@ -1,0 +1,72 @@
+"""Expert-usage statistics and golden actions, computed after a stage is trained.
+
+- Usage: per layer, p(E | task) (mean router probability; the MI loss's constant for later stages)
+  and the top-K selection frequency (the dashboard's histogram), over the task's training windows at
+  random diffusion steps, as the router sees them in training.
+- Golden actions: a fixed-seed action chunk on fixed observations. They are recomputed after every
+  later stage and must be bit-identical: the proof that nothing an older task uses has changed.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from sdp.data.dataset import WindowDataset
+from sdp.moe import RoutingRecord
+from sdp.policy import SparseDiffusionPolicy
+
+GOLDEN_SEED = 1234
+GOLDEN_BATCH = 4
+
+
+@torch.no_grad()
+def compute_usage(
+    policy: SparseDiffusionPolicy, task: str, ds: WindowDataset, n_windows: int = 1024, seed: int = 0
+) -> list[dict[str, list[float] | list[int]]]:
+    """Per layer: {"candidates", "p" (mean router probability), "frequency" (top-K share, sums to 1)}.
+
+    Also writes them into the task's router buffers (`usage`, `frequency`), which are saved with it.
+    """
+    gen = torch.Generator().manual_seed(seed)
+    device = next(policy.parameters()).device
+    idx = torch.randperm(len(ds), generator=gen)[:n_windows]
+    batch = ds.get(idx)
+    obs = policy.obs_tensor({k: v.to(device) for k, v in batch["obs"].items()}, task)
+    action = policy.normalizers[task].normalize_action(batch["action"].to(device))
+    noise = torch.randn(action.shape, generator=gen).to(device)
+    t = torch.randint(0, policy.schedule.T, (action.shape[0],), generator=gen).to(device)
+    record = RoutingRecord()
+    policy.denoiser(policy.schedule.add_noise(action, noise, t), t, obs, task, record=record)
+    out = []
+    for layer, probs, choices in zip(policy.moe_layers, record.probs, record.choices):
+        router = layer.routers[task]
+        C = len(router.candidates)
+        p = probs.mean(0)  # (C,)
+        freq = torch.bincount(choices.reshape(-1), minlength=C).float()
+        freq = freq / freq.sum()
+        router.usage.copy_(p)
+        router.frequency.copy_(freq)
+        out.append({"candidates": list(router.candidates), "p": p.tolist(), "frequency": freq.tolist()})
+    return out
+
+
+def golden_observations(policy: SparseDiffusionPolicy, task: str) -> dict[str, Tensor]:
+    """Fixed observations inside the task's data range, derived from its normalizer alone."""
+    spec = policy.tasks[task]
+    norm = policy.normalizers[task]
+    To = policy.cfg.n_obs_steps
+    grid = torch.linspace(-0.9, 0.9, GOLDEN_BATCH * To).view(GOLDEN_BATCH, To, 1)  # (B, To, 1)
+    lo, hi = norm.obs_min.cpu(), norm.obs_max.cpu()
+    frames = lo + (grid + 1) / 2 * (hi - lo)  # (B, To, Do)
+    out, i = {}, 0
+    for key, dim in spec.obs_dims.items():
+        out[key] = frames[..., i : i + dim].contiguous()
+        i += dim
+    return out
+
+
+def golden_actions(policy: SparseDiffusionPolicy, task: str) -> Tensor:
+    """(GOLDEN_BATCH, Ta, Da) actions for the golden observations with a fixed seed."""
+    gen = torch.Generator().manual_seed(GOLDEN_SEED)
+    return policy.predict_action(golden_observations(policy, task), task, generator=gen).cpu()

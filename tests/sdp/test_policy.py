@@ -1,0 +1,90 @@
+"""predict_action: shapes, determinism, batch invariance, and clear errors on bad observations."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from sdp.config import ModelConfig
+from sdp.policy import ObsError, SparseDiffusionPolicy
+from sdp.stages import Stage, add_task
+from tests.sdp.conftest import make_task
+
+
+@pytest.fixture
+def policy(small_cfg: ModelConfig) -> SparseDiffusionPolicy:
+    pol = SparseDiffusionPolicy(small_cfg)
+    spec, _, norm = make_task("a", 0, small_cfg)
+    add_task(pol, spec, Stage.BASE, {"a": norm})
+    return pol
+
+
+def obs(pol: SparseDiffusionPolicy, B: int, seed: int = 0) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    return {
+        k: torch.randn(B, pol.cfg.n_obs_steps, d, generator=g) for k, d in pol.tasks["a"].obs_dims.items()
+    }
+
+
+def test_shapes_and_seed_determinism(policy: SparseDiffusionPolicy) -> None:
+    o = obs(policy, 3)
+    a1 = policy.predict_action(o, "a", generator=torch.Generator().manual_seed(1))
+    a2 = policy.predict_action(o, "a", generator=torch.Generator().manual_seed(1))
+    a3 = policy.predict_action(o, "a", generator=torch.Generator().manual_seed(2))
+    cfg = policy.cfg
+    assert a1.shape == (3, cfg.n_action_steps, cfg.action_dim)
+    assert torch.equal(a1, a2) and not torch.equal(a1, a3)
+
+
+def test_batched_equals_alone(policy: SparseDiffusionPolicy) -> None:
+    B = 6
+    o = obs(policy, B)
+    noise = torch.randn(
+        B, policy.cfg.horizon, policy.cfg.action_dim, generator=torch.Generator().manual_seed(3)
+    )
+    together = policy.predict_action(o, "a", noise=noise)
+    for i in range(B):
+        alone = policy.predict_action({k: v[i : i + 1] for k, v in o.items()}, "a", noise=noise[i : i + 1])
+        assert torch.equal(alone[0], together[i]), i
+
+
+def test_extra_keys_are_ignored_and_object_state_is_accepted(policy: SparseDiffusionPolicy) -> None:
+    o = obs(policy, 2)
+    g = lambda: torch.Generator().manual_seed(0)  # noqa: E731
+    ref = policy.predict_action(o, "a", generator=g())
+    renamed = {("object-state" if k == "object" else k): v for k, v in o.items()}
+    renamed["robot0_joint_pos"] = torch.zeros(2, 2, 7)
+    assert torch.equal(policy.predict_action(renamed, "a", generator=g()), ref)
+
+
+@pytest.mark.parametrize(
+    ("mutate", "match"),
+    [
+        (lambda o: o.pop("robot0_eef_pos"), "robot0_eef_pos.*missing"),
+        (
+            lambda o: o.__setitem__("object", torch.zeros(2, 2, 5)),
+            r"obs\['object'\] must have shape \(B, 2, 6\)",
+        ),
+        (lambda o: o.__setitem__("object", torch.zeros(2, 3, 6)), "must have shape"),
+        (lambda o: o["object"].__setitem__((0, 0, 0), float("nan")), "NaN or inf"),
+    ],
+)
+def test_bad_observations_name_the_key(policy: SparseDiffusionPolicy, mutate, match: str) -> None:
+    o = obs(policy, 2)
+    mutate(o)
+    with pytest.raises(ObsError, match=match):
+        policy.predict_action(o, "a")
+
+
+def test_unknown_task(policy: SparseDiffusionPolicy) -> None:
+    with pytest.raises(KeyError, match="unknown task 'zzz'"):
+        policy.predict_action(obs(policy, 1), "zzz")
+
+
+def test_param_counts(policy: SparseDiffusionPolicy) -> None:
+    c = policy.param_counts("a")
+    assert c["total"] == sum(p.numel() for p in policy.parameters()) == c["trainable"]
+    # active = everything but the experts not chosen: 4 experts per layer, top-2
+    layer = policy.moe_layers[0]
+    per_expert = sum(p[0].numel() for p in layer.banks[0].parameters())
+    assert c["total"] - c["active"] == policy.cfg.n_layer * (4 - 2) * per_expert
