@@ -115,7 +115,7 @@ class SparseDiffusionPolicy(nn.Module):
         noise = torch.randn(action.shape, generator=generator, device=action.device)
         t = torch.randint(0, self.schedule.T, (B,), generator=generator, device=action.device)
         noisy = self.schedule.add_noise(action, noise, t)
-        want_mi = with_mi and self.cfg.mi_weight > 0 and len(self.tasks) > 1
+        want_mi = with_mi and self.cfg.mi_weight > 0 and len(self.tasks) > 1 and bool(self.moe_layers)
         aux: list[Tensor] | None = [] if want_mi else None
         pred = self.denoiser(noisy, t, obs, task, aux=aux)
         bc = F.mse_loss(pred.float(), noise)

@@ -1,0 +1,93 @@
+"""Baselines for the comparison tables.
+
+- TCD (task-conditioned diffusion, the paper's dense multitask baseline): the same trunk, a learned
+  task-embedding token added to the cross-attention memory, and dense FFNs of width top_k *
+  expert_hidden, so its active parameters per token match SDP's.
+- FFT (fine-tune everything on each new task) needs no class of its own: it is `Stage.FFT` in
+  sdp.stages, on the SDP model.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from sdp.config import ModelConfig, TaskSpec
+from sdp.denoiser import Denoiser
+from sdp.moe import RoutingRecord
+from sdp.nn import Linear
+from sdp.policy import SparseDiffusionPolicy
+
+
+class DenseFFN(nn.Module):
+    """d -> top_k * h -> d with GELU: the dense block with SDP's active width. Ignores the task."""
+
+    def __init__(self, d: int, hidden: int):
+        super().__init__()
+        self.fc1, self.fc2 = Linear(d, hidden), Linear(hidden, d)
+
+    def forward(
+        self, x: Tensor, task: str, aux: list | None = None, record: RoutingRecord | None = None
+    ) -> Tensor:
+        return self.fc2(nn.functional.gelu(self.fc1(x)))
+
+
+class TCDDenoiser(Denoiser):
+    """Memory = [time token, task token, obs tokens]; every FFN dense."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__(cfg)
+        d, H, To = cfg.n_emb, cfg.horizon, cfg.n_obs_steps
+        for block in self.blocks:
+            block.moe = DenseFFN(d, cfg.top_k * cfg.expert_hidden)
+        self.task_emb = nn.ParameterDict()
+        self.cond_pos_emb = nn.Parameter(torch.randn(1, 2 + To, d) * 0.02)
+        t, s = torch.arange(H)[:, None], torch.arange(2 + To)[None, :]
+        self.register_buffer("mem_mask", (s <= 1) | (t >= s - 2), persistent=False)  # (H, 2+To)
+
+    @property
+    def moe_layers(self) -> list:
+        return []
+
+    def add_obs_encoder(self, spec: TaskSpec) -> Linear:
+        self.task_emb[spec.name] = nn.Parameter(torch.randn(1, 1, self.cfg.n_emb) * 0.02)
+        return super().add_obs_encoder(spec)
+
+    def forward(
+        self,
+        sample: Tensor,
+        timestep: Tensor,
+        obs: Tensor,
+        task: str,
+        aux: list[Tensor] | None = None,
+        record: RoutingRecord | None = None,
+    ) -> Tensor:
+        B = sample.shape[0]
+        x = self.drop(self.input_emb(sample) + self.pos_emb)  # (B, H, d)
+        t_tok = self.time_emb(timestep).unsqueeze(1).to(x.dtype)  # (B, 1, d)
+        task_tok = self.task_emb[task].expand(B, 1, -1).to(x.dtype)  # (B, 1, d)
+        o_tok = self.obs_encoders[task](obs)  # (B, To, d)
+        mem = torch.cat([t_tok, task_tok, o_tok], dim=1) + self.cond_pos_emb  # (B, 2+To, d)
+        mem = self.cond_encoder(self.drop(mem))
+        for block in self.blocks:
+            x = block(x, mem, task, self.self_mask, self.mem_mask, None, None)
+        return self.head(self.ln_f(x))
+
+
+class TCDPolicy(SparseDiffusionPolicy):
+    """Dense task-conditioned diffusion policy with the SDP policy interface."""
+
+    denoiser_cls = TCDDenoiser
+
+    def task_modules(self, task: str) -> list[nn.Module]:
+        return [self.denoiser.obs_encoders[task], self.normalizers[task]]
+
+    def param_counts(self, task: str) -> dict[str, int]:
+        self._check_task(task)
+        total = sum(p.numel() for p in self.parameters())
+        other_enc = sum(
+            p.numel() for t, m in self.denoiser.obs_encoders.items() if t != task for p in m.parameters()
+        )
+        other_emb = sum(p.numel() for t, p in self.denoiser.task_emb.items() if t != task)
+        trainable = sum(p.numel() for p in self.parameters() if p.requires_grad)
+        return {"total": total, "active": total - other_enc - other_emb, "trainable": trainable}
