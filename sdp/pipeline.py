@@ -1,0 +1,96 @@
+"""One call that runs a whole stage: demos in, a registry-ready StageOutputs out.
+
+Workers call this between loading from and registering into the registry; notebooks call it too.
+
+    outputs = run_stage(policy, "continual", {"can": demos}, train_cfg, new_expert_ids=[8, 9, 10, 11])
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from sdp.artifacts import StageOutputs, export_stage
+from sdp.config import ModelConfig, TaskSpec, TrainConfig
+from sdp.data.dataset import WindowDataset, split_episodes
+from sdp.data.types import DEFAULT_OBS_KEYS, DatasetError, DemoSet, canonical_obs_key
+from sdp.normalizer import Normalizer
+from sdp.policy import SparseDiffusionPolicy
+from sdp.stages import Stage, add_task
+from sdp.train import Progress, TrainResult, train
+from sdp.usage import compute_usage
+
+
+@dataclass(frozen=True)
+class StageResult:
+    outputs: StageOutputs
+    train: TrainResult
+    plan_expert_ids: list[int]
+
+
+def task_spec_for(
+    name: str, demos: DemoSet, obs_keys: list[str] | None = None, env: str | None = None
+) -> TaskSpec:
+    """A TaskSpec from a dataset: the named keys (default robomimic's low-dim set) with their dims."""
+    dims = demos.obs_dims
+    keys = [canonical_obs_key(k) for k in (obs_keys or DEFAULT_OBS_KEYS)]
+    missing = [k for k in keys if k not in dims]
+    if missing:
+        raise DatasetError(
+            f"the dataset has no observation {missing[0]!r}; it has {sorted(dims)}", field=missing[0]
+        )
+    env = env or demos.env_args.get("env_name")
+    return TaskSpec(name=name, obs_dims={k: dims[k] for k in keys}, action_dim=demos.action_dim, env=env)
+
+
+def prepare(spec: TaskSpec, demos: DemoSet, cfg: ModelConfig, val_fraction: float, seed: int):
+    """(train windows, validation windows or None, normalizer fitted on the training demos)."""
+    tr, va = split_episodes(len(demos.episodes), val_fraction, seed)
+    train_ds = WindowDataset([demos.episodes[i] for i in tr], spec, cfg)
+    val_ds = WindowDataset([demos.episodes[i] for i in va], spec, cfg) if va else None
+    obs, act = train_ds.frames()
+    return train_ds, val_ds, Normalizer.fit(obs, act)
+
+
+def run_stage(
+    policy: SparseDiffusionPolicy,
+    stage: Stage | str,
+    demos: dict[str, DemoSet],
+    train_cfg: TrainConfig,
+    *,
+    obs_keys: dict[str, list[str] | None] | None = None,
+    envs: dict[str, str | None] | None = None,
+    new_expert_ids: list[int] | None = None,
+    progress: Callable[[Progress], None] | None = None,
+    should_cancel: Callable[[], bool] | None = None,
+) -> StageResult:
+    """Add the task(s) in `demos` to `policy` for `stage`, train, compute usage, and package it all.
+
+    On an exception (including sdp.train.Cancelled) the caller should discard `policy`: it is
+    half-trained, and nothing has been registered anywhere.
+    """
+    stage = Stage(stage)
+    specs, train_sets, val_sets, norms = [], {}, {}, {}
+    for name, d in demos.items():
+        spec = task_spec_for(name, d, (obs_keys or {}).get(name), (envs or {}).get(name))
+        tr, va, norm = prepare(spec, d, policy.cfg, train_cfg.val_fraction, train_cfg.seed)
+        specs.append(spec)
+        train_sets[name], norms[name] = tr, norm
+        if va is not None:
+            val_sets[name] = va
+    plan = add_task(
+        policy,
+        specs,
+        stage,
+        norms,
+        new_expert_ids=new_expert_ids,
+        seed=train_cfg.seed,
+        replace=stage is not Stage.BASE,
+    )
+    result = train(
+        policy, train_sets, train_cfg, progress=progress, should_cancel=should_cancel, val_datasets=val_sets
+    )
+    for name, ds in train_sets.items():
+        compute_usage(policy, name, ds, seed=train_cfg.seed)
+    outputs = export_stage(policy, stage.value, plan.tasks, plan.new_expert_ids)
+    return StageResult(outputs=outputs, train=result, plan_expert_ids=plan.new_expert_ids)

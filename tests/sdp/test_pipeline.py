@@ -1,0 +1,66 @@
+"""run_stage: demos in, registry-ready outputs out, for base, continual and transfer."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from sdp.artifacts import build_policy, golden_tensors, load
+from sdp.config import ModelConfig, TrainConfig
+from sdp.data.synthetic import synthetic_demos
+from sdp.data.types import DatasetError
+from sdp.pipeline import run_stage, task_spec_for
+from sdp.policy import SparseDiffusionPolicy
+from sdp.train import Cancelled
+
+FAST = TrainConfig(steps=10, batch_size=16, warmup_steps=2, progress_every=5)
+
+
+def test_three_stages_make_complete_outputs(small_cfg: ModelConfig) -> None:
+    policy = SparseDiffusionPolicy(small_cfg)
+    seen = []
+    base = run_stage(policy, "base", {"a": synthetic_demos(0, 5, 30)}, FAST, progress=seen.append)
+    assert [p.step for p in seen] == [5, 10]
+    out = base.outputs
+    assert out.stage == "base" and len(out.experts) == small_cfg.n_layer * small_cfg.n_experts
+    rec = out.tasks[0]
+    assert rec.artifacts.spec.obs_keys == [
+        "object",
+        "robot0_eef_pos",
+        "robot0_eef_quat",
+        "robot0_gripper_qpos",
+    ]
+    assert rec.params["trainable"] == rec.params["total"]
+    assert len(rec.usage) == small_cfg.n_layer and abs(sum(rec.usage[0]["frequency"]) - 1) < 1e-5
+    assert torch.equal(load(rec.artifacts.router)["0.usage"], torch.tensor(rec.usage[0]["p"]))
+
+    cont = run_stage(policy, "continual", {"b": synthetic_demos(1, 5, 30)}, FAST, new_expert_ids=[40, 41])
+    assert sorted({e.meta["id"] for e in cont.outputs.experts}) == [40, 41]
+    assert cont.outputs.trunk.sha256 == out.trunk.sha256  # frozen trunk: same content address
+    tr = run_stage(policy, "transfer", {"c": synthetic_demos(2, 5, 30)}, FAST)
+    assert (
+        tr.outputs.experts == []
+        and tr.outputs.tasks[0].params["trainable"] < 0.05 * tr.outputs.tasks[0].params["total"]
+    )
+
+    # a policy assembled from the outputs reproduces each task's golden actions exactly
+    experts = out.experts + cont.outputs.experts
+    for stage in (base, cont, tr):
+        rec = stage.outputs.tasks[0]
+        alone = build_policy(small_cfg, out.trunk, experts, [rec.artifacts])
+        obs, actions = golden_tensors(rec.golden)
+        got = alone.predict_action(
+            obs, rec.artifacts.spec.name, generator=torch.Generator().manual_seed(1234)
+        )
+        assert torch.equal(got, actions)
+
+
+def test_cancel_and_bad_keys(small_cfg: ModelConfig) -> None:
+    policy = SparseDiffusionPolicy(small_cfg)
+    with pytest.raises(Cancelled):
+        run_stage(policy, "base", {"a": synthetic_demos(0, 3, 30)}, FAST, should_cancel=lambda: True)
+    with pytest.raises(DatasetError, match="no observation 'cube_pos'") as e:
+        task_spec_for("a", synthetic_demos(0, 2, 20), ["cube_pos"])
+    assert e.value.field == "cube_pos"
+    spec = task_spec_for("a", synthetic_demos(0, 2, 20), ["object-state"])
+    assert spec.obs_keys == ["object"]
