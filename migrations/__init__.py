@@ -1,0 +1,1 @@
+"""Alembic migrations of the registry database (see service.db.upgrade)."""

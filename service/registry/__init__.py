@@ -1,0 +1,83 @@
+"""The registry: immutable, content-addressed artifacts, versioned task routers, jobs and datasets.
+
+This is the Python API that the API server and the Celery workers share. Every method runs in its
+own transaction and returns plain dataclasses or dicts (never ORM objects).
+
+    from service.registry import Registry
+    reg = Registry.from_settings()            # or Registry(session_factory), Registry.from_url(url)
+
+Jobs
+    create_job(kind, task, params) -> job_id           kind: learn | transfer | evaluate
+    get_job(job_id) -> JobInfo;  list_jobs(status=None, task=None, kind=None, limit=100)
+    mark_running(job_id) -> bool                       False: cancelled or already ended; skip it
+    update_progress(job_id, progress: dict) -> bool    merges; appends {step, loss} to the history;
+                                                       returns cancel_requested
+    finish_job(job_id, status, result=None, error=None) -> JobInfo   succeeded | failed | cancelled
+    request_cancel(job_id) -> JobInfo;  cancel_requested(job_id) -> bool
+    set_broker_task_id(job_id, broker_task_id)
+
+Datasets
+    add_dataset(data: bytes, filename=None) -> DatasetInfo    validated by sdp.data.robomimic
+    add_dataset_file(path, filename=None) -> DatasetInfo
+    get_dataset(sha) -> DatasetInfo;  dataset_bytes(sha) -> bytes
+    dataset_demos(sha, obs_keys=None, action_dim=None) -> sdp.data.types.DemoSet
+
+Stages (what a learn worker calls, in this order)
+    allocate_expert_ids(job_id, n) -> list[int]        atomic, monotonic, idempotent per job
+    library_for_stage(task, mode) -> LibraryState      mode: auto | base | continual | transfer
+    build_policy_for_stage(task, mode, model_config=None) -> (SparseDiffusionPolicy, LibraryState)
+    register_stage(job_id, outputs: StageOutputs, datasets: {task: dataset_sha},
+                   parent_trunk: str | None) -> StageRecord
+        one transaction, idempotent by job id; afterwards every served task's golden actions are
+        recomputed from the registry and must be bit-identical, else GoldenMismatch and rollback.
+        Compute the golden actions (sdp.artifacts.export_stage) with the policy on the CPU: the
+        check runs on the CPU.
+    task_policy(task, version=None) -> (SparseDiffusionPolicy, version)   only that task's artifacts
+    add_evaluation(job_id, task, version, result: EvalResult.to_dict()) -> dict
+
+Reads (the API)
+    current_version, list_tasks, task_detail, set_alias, task_usage, export_bundle,
+    list_experts, get_expert, job_counts, ping
+
+Errors: NotFound (404), Conflict (409), InvalidInput (422), GoldenMismatch, and
+sdp.artifacts.IntegrityError (re-exported as ArtifactIntegrityError) when stored bytes do not match
+their sha256: nothing is built from them.
+"""
+
+from __future__ import annotations
+
+from service.registry.datasets import DatasetsMixin
+from service.registry.jobs import JobsMixin
+from service.registry.stages import StagesMixin
+from service.registry.types import (
+    ArtifactIntegrityError,
+    Conflict,
+    DatasetInfo,
+    GoldenMismatch,
+    InvalidInput,
+    JobInfo,
+    LibraryState,
+    NotFound,
+    RegistryError,
+    StageRecord,
+)
+from service.registry.views import ViewsMixin
+
+
+class Registry(JobsMixin, DatasetsMixin, StagesMixin, ViewsMixin):
+    """See the module docstring. `Registry(session_factory)` with a sqlalchemy sessionmaker."""
+
+
+__all__ = [
+    "ArtifactIntegrityError",
+    "Conflict",
+    "DatasetInfo",
+    "GoldenMismatch",
+    "InvalidInput",
+    "JobInfo",
+    "LibraryState",
+    "NotFound",
+    "Registry",
+    "RegistryError",
+    "StageRecord",
+]

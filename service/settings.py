@@ -1,0 +1,114 @@
+"""Service settings: environment variables prefixed `SDP_`, read once by `get_settings()`.
+
+| variable                 | default                                    | meaning                                     |
+|--------------------------|--------------------------------------------|---------------------------------------------|
+| SDP_DATA_DIR             | ./sdp-data                                 | registry DB, broker folders, temp uploads   |
+| SDP_DATABASE_URL         | sqlite:///<data dir>/registry.db           | or postgresql+psycopg://user@host/db        |
+| SDP_BROKER_URL           | filesystem:// in <data dir>/broker         | or redis://host:6379/0                      |
+| SDP_API_TOKENS           | (none: no auth)                            | comma-separated bearer tokens               |
+| SDP_PROTECT_ACT          | 0                                          | 1: /policy/{task}/act needs a token too     |
+| SDP_MAX_UPLOAD_MB        | 1024                                       | largest dataset upload (413 above)          |
+| SDP_POLICY_CACHE_SIZE    | 16                                         | assembled policies kept (LRU)               |
+| SDP_BATCH_MAX_SIZE       | 32                                         | most /act requests run as one batch         |
+| SDP_BATCH_MAX_WAIT_MS    | 0                                          | extra wait to fill a batch (0: continuous)  |
+| SDP_TORCH_THREADS        | (torch default)                            | intra-op threads for inference              |
+
+Nothing here runs at import time: the app factory, the CLI and the workers call `get_settings()`.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+from typing import Annotated, Any
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    """Every setting of the service. Build one directly in tests: `Settings(data_dir=tmp_path)`."""
+
+    model_config = SettingsConfigDict(env_prefix="SDP_", extra="ignore")
+
+    data_dir: Path = Field(
+        default=Path("./sdp-data"), description="Data directory: SQLite registry, broker, temp."
+    )
+    database_url: str | None = Field(
+        default=None, description="SQLAlchemy URL; default SQLite in the data dir."
+    )
+    broker_url: str | None = Field(
+        default=None, description="Celery broker URL; default filesystem in the data dir."
+    )
+    api_tokens: Annotated[list[str], NoDecode] = Field(
+        default_factory=list, description="Bearer tokens; when set, mutating calls need one."
+    )
+    protect_act: bool = Field(default=False, description="Require a token for /policy/{task}/act as well.")
+    max_upload_mb: float = Field(default=1024, gt=0, description="Largest accepted dataset upload, in MiB.")
+    policy_cache_size: int = Field(default=16, ge=1, description="Assembled policies kept in memory (LRU).")
+    batch_max_size: int = Field(default=32, ge=1, description="Most /act requests computed as one batch.")
+    batch_max_wait_ms: float = Field(
+        default=0.0, ge=0, description="Wait this long for a batch to fill; 0 = continuous batching."
+    )
+    torch_threads: int | None = Field(default=None, ge=1, description="torch intra-op threads for inference.")
+    max_train_steps: int = Field(
+        default=1_000_000, ge=1, description="Upper bound on `steps` of a learn request."
+    )
+
+    @field_validator("api_tokens", mode="before")
+    @classmethod
+    def _split_tokens(cls, v: Any) -> Any:
+        if isinstance(v, str):
+            return [t.strip() for t in v.split(",") if t.strip()]
+        return v
+
+    @property
+    def db_url(self) -> str:
+        """The database URL in use (SQLite in the data dir unless SDP_DATABASE_URL is set)."""
+        if self.database_url:
+            return normalize_db_url(self.database_url)
+        return f"sqlite:///{(self.data_dir / 'registry.db').resolve()}"
+
+    @property
+    def max_upload_bytes(self) -> int:
+        return int(self.max_upload_mb * 1024 * 1024)
+
+    def ensure_dirs(self) -> None:
+        self.data_dir.mkdir(parents=True, exist_ok=True)
+
+
+def normalize_db_url(url: str) -> str:
+    """Plain `postgresql://` / `postgres://` URLs use psycopg 3, the driver this project installs."""
+    for prefix in ("postgresql://", "postgres://"):
+        if url.startswith(prefix):
+            return "postgresql+psycopg://" + url[len(prefix) :]
+    return url
+
+
+def broker_settings(settings: Settings) -> tuple[str, dict[str, Any]]:
+    """(broker URL, Celery `broker_transport_options`) for the API's client and for the workers.
+
+    The default is kombu's server-less filesystem transport in `<data dir>/broker`: producer and
+    consumer read and write the same `queue` folder. With SDP_BROKER_URL set (e.g. Redis) the
+    options are empty.
+    """
+    if settings.broker_url:
+        return settings.broker_url, {}
+    root = (settings.data_dir / "broker").resolve()
+    folders = {
+        "data_folder_in": root / "queue",
+        "data_folder_out": root / "queue",
+        "processed_folder": root / "processed",
+        "control_folder": root / "control",
+    }
+    for folder in folders.values():
+        folder.mkdir(parents=True, exist_ok=True)
+    options: dict[str, Any] = {k: str(v) for k, v in folders.items()}
+    options["store_processed"] = False
+    return "filesystem://", options
+
+
+@lru_cache
+def get_settings() -> Settings:
+    """The process's settings, read from the environment once."""
+    return Settings()
