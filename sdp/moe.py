@@ -93,6 +93,7 @@ class RoutingRecord:
 
 
 COUNTER = DispatchCounter()
+SMALL_DISPATCH_ROWS = 512  # inference with at most this many routed rows takes the low-overhead path
 
 
 class MoELayer(nn.Module):
@@ -104,6 +105,7 @@ class MoELayer(nn.Module):
         self.banks = nn.ModuleList()
         self.routers = nn.ModuleDict()
         self._plans: dict[str, list[tuple[int, int, int]]] = {}
+        self._stack_cache: dict[str, tuple[tuple, tuple[Tensor, ...]]] = {}
 
     # -- structure -------------------------------------------------------------------------------
     def expert_ids(self) -> list[int]:
@@ -118,6 +120,7 @@ class MoELayer(nn.Module):
         pos = sum(1 for b in self.banks if b.ids[0] < bank.ids[0])
         self.banks.insert(pos, bank)
         self._plans.clear()
+        self._stack_cache.clear()
         return bank
 
     def bank_of(self, expert_id: int) -> ExpertBank:
@@ -133,6 +136,7 @@ class MoELayer(nn.Module):
         router = router if router is not None else Router(self.d, candidates)
         self.routers[task] = router
         self._plans.pop(task, None)
+        self._stack_cache.pop(task, None)
         return router
 
     def _check_candidates(self, candidates: list[int]) -> None:
@@ -180,7 +184,48 @@ class MoELayer(nn.Module):
         y = self._dispatch(xf, idx, gate.to(xf.dtype), task)  # (N, d)
         return y.view(B, T, d)
 
+    def _stacked(self, task: str) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """The router's candidate experts stacked (C, ...) for inference, cached until a weight changes."""
+        banks = [self.banks[bi] for bi, _, _ in self._plan(task)]
+        params = [getattr(b, n) for n in ("w1", "b1", "w2", "b2") for b in banks]
+        key = tuple((id(p), p._version) for p in params)
+        hit = self._stack_cache.get(task)
+        if hit is None or hit[0] != key:
+            with torch.no_grad():
+                n = len(banks)
+                stacked = tuple(torch.cat(params[i * n : (i + 1) * n]) for i in range(4))
+            hit = (key, stacked)
+            self._stack_cache[task] = hit
+        return hit[1]  # type: ignore[return-value]
+
     def _dispatch(self, xf: Tensor, idx: Tensor, gate: Tensor, task: str) -> Tensor:
+        if not torch.is_grad_enabled() and idx.numel() <= SMALL_DISPATCH_ROWS:
+            return self._dispatch_small(xf, idx, gate, task)
+        return self._dispatch_grouped(xf, idx, gate, task)
+
+    def _dispatch_small(self, xf: Tensor, idx: Tensor, gate: Tensor, task: str) -> Tensor:
+        """Inference on few tokens (acting): one grouped matmul pair over the stacked candidates,
+        with every routed row computed twice so that no expert ever sees a single row (GEMV rounds
+        differently from GEMM). Per row this is the same arithmetic as _dispatch_grouped."""
+        N, d = xf.shape
+        K = idx.shape[1]
+        w1, b1, w2, b2 = self._stacked(task)
+        flat = idx.reshape(-1)  # (N*K,)
+        order = flat.argsort(stable=True)
+        rows2 = flat.index_select(0, order).repeat_interleave(2)  # expert of each doubled row
+        offs = (torch.bincount(flat, minlength=w1.shape[0]).cumsum(0) * 2).to(torch.int32)
+        x2 = xf.index_select(0, (order // K).repeat_interleave(2))  # (2NK, d)
+        hdn = F.gelu(F.grouped_mm(x2, w1, offs=offs) + b1.index_select(0, rows2))  # (2NK, h)
+        out = (F.grouped_mm(hdn, w2, offs=offs) + b2.index_select(0, rows2))[::2]  # (NK, d), sorted
+        COUNTER.tokens += N
+        COUNTER.routed_rows += N * K
+        COUNTER.computed_rows += 2 * N * K
+        y_rows = torch.empty_like(out).index_copy_(0, order, out)  # (token, k) order
+        return (y_rows.view(N, K, d) * gate.unsqueeze(-1)).sum(1)  # (N, d)
+
+    def _dispatch_grouped(self, xf: Tensor, idx: Tensor, gate: Tensor, task: str) -> Tensor:
+        """Training and large batches: per bank, only the rows routed to its experts, singleton
+        groups padded to two rows (see _dispatch_small for why)."""
         N, d = xf.shape
         K = idx.shape[1]
         C = len(self.routers[task].candidates)

@@ -107,6 +107,7 @@ def _drop_task(policy: SparseDiffusionPolicy, task: str) -> None:
     for layer in policy.moe_layers:
         del layer.routers[task]
         layer._plans.pop(task, None)
+        layer._stack_cache.pop(task, None)
     del policy.denoiser.obs_encoders[task]
     del policy.normalizers[task]
     del policy.tasks[task]

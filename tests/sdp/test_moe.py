@@ -116,3 +116,20 @@ def test_banks_stay_in_id_order_whatever_order_they_arrive() -> None:
     layer.add_bank([4, 5])
     assert layer.expert_ids() == [0, 1, 4, 5, 8, 9]
     layer.add_router("x", [0, 1, 4, 5])
+
+
+def test_small_and_large_inference_paths_agree_bit_for_bit() -> None:
+    from sdp.moe import SMALL_DISPATCH_ROWS
+
+    layer = make_layer(pool=16, banks=2)
+    x = torch.randn(64, 10, 32)  # 1280 routed rows: the grouped path
+    assert x.shape[0] * x.shape[1] * layer.top_k > SMALL_DISPATCH_ROWS
+    with torch.no_grad():
+        big = layer(x, "t")
+        for i in (0, 17, 63):
+            assert torch.equal(layer(x[i : i + 1], "t")[0], big[i])  # 20 rows: the small path
+    with torch.no_grad():  # the cache follows weight updates
+        layer.banks[0].w1.add_(1.0)
+        torch.testing.assert_close(
+            layer(x[:1], "t"), dense_reference(layer, x[:1], "t"), atol=1e-4, rtol=1e-4
+        )
