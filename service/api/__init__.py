@@ -1,0 +1,24 @@
+"""HTTP routers, one module per resource. `responses(...)` documents the error statuses of an
+endpoint with the shared error body, so that OpenAPI lists every status a client can get."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from service.schemas import ErrorBody
+
+_DESCRIPTIONS = {
+    401: "No API token (only when SDP_API_TOKENS is set).",
+    403: "The API token is not valid.",
+    404: "Unknown task, version, dataset, job or expert.",
+    409: "Conflicts with the registry's state (e.g. a transfer with no experts yet, or a stage already queued).",
+    413: "The upload is larger than SDP_MAX_UPLOAD_MB.",
+    422: "Bad input: `field` names it and `detail` says what was expected.",
+    500: "A server-side fault, e.g. a stored artifact failed its sha256 check (`artifact` names it).",
+    503: "The database or the broker is unavailable.",
+}
+AUTH = (401, 403)
+
+
+def responses(*codes: int) -> dict[int | str, dict[str, Any]]:
+    return {c: {"model": ErrorBody, "description": _DESCRIPTIONS[c]} for c in codes}

@@ -1,0 +1,188 @@
+"""POST /datasets: upload a robomimic HDF5 file. The body is streamed to a temp file in the data dir
+(never held in memory whole) and refused with 413 as soon as it passes SDP_MAX_UPLOAD_MB."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+from fastapi import APIRouter, Request
+from python_multipart.multipart import MultipartParseError, MultipartParser, parse_options_header
+from starlette.concurrency import run_in_threadpool
+
+from service.api import AUTH, responses
+from service.deps import Authorized, RegistryDep, SettingsDep
+from service.errors import ApiError
+from service.registry import DatasetInfo
+from service.schemas import DatasetOut
+
+router = APIRouter(tags=["datasets"])
+MULTIPART_SLACK = 64 * 1024  # multipart headers and boundaries on top of the file itself
+
+UPLOAD_BODY = {
+    "required": True,
+    "content": {
+        "multipart/form-data": {
+            "schema": {
+                "type": "object",
+                "required": ["file"],
+                "properties": {
+                    "file": {
+                        "type": "string",
+                        "format": "binary",
+                        "description": "A robomimic HDF5 file: data/demo_i/{obs/<key>, actions, ...} and "
+                        "data.attrs['env_args'].",
+                    }
+                },
+            }
+        }
+    },
+}
+
+
+def dataset_out(d: DatasetInfo) -> DatasetOut:
+    return DatasetOut(
+        id=d.sha256,
+        n_demos=d.n_demos,
+        n_samples=d.n_samples,
+        obs_keys=d.obs_dims,
+        action_dim=d.action_dim,
+        env_args=d.env_args,
+        filename=d.filename,
+        size_bytes=d.size_bytes,
+        created_at=d.created_at,
+    )
+
+
+class _FilePart:
+    """Callbacks for python-multipart: the part named `file` goes to `out`, the rest is dropped."""
+
+    def __init__(self, out: Any, limit: int):
+        self.out, self.limit = out, limit
+        self.header_field, self.header_value = b"", b""
+        self.headers: dict[bytes, bytes] = {}
+        self.in_file = False
+        self.found = False
+        self.filename: str | None = None
+        self.size = 0
+
+    def callbacks(self) -> dict[str, Any]:
+        return {
+            "on_part_begin": self.part_begin,
+            "on_header_field": lambda d, s, e: setattr(self, "header_field", self.header_field + d[s:e]),
+            "on_header_value": lambda d, s, e: setattr(self, "header_value", self.header_value + d[s:e]),
+            "on_header_end": self.header_end,
+            "on_headers_finished": self.headers_finished,
+            "on_part_data": self.part_data,
+            "on_part_end": self.part_end,
+        }
+
+    def part_begin(self) -> None:
+        self.headers, self.in_file = {}, False
+
+    def header_end(self) -> None:
+        self.headers[self.header_field.lower()] = self.header_value
+        self.header_field, self.header_value = b"", b""
+
+    def headers_finished(self) -> None:
+        _, opts = parse_options_header(self.headers.get(b"content-disposition", b""))
+        if opts.get(b"name") == b"file" and not self.found:
+            self.in_file = self.found = True
+            name = opts.get(b"filename")
+            self.filename = os.path.basename(name.decode("utf-8", "replace")) if name else None
+
+    def part_data(self, data: bytes, start: int, end: int) -> None:
+        if not self.in_file:
+            return
+        self.size += end - start
+        if self.size > self.limit:
+            raise _TooLarge()
+        self.out.write(data[start:end])
+
+    def part_end(self) -> None:
+        self.in_file = False
+
+
+class _TooLarge(Exception):
+    pass
+
+
+def _too_large(limit: int) -> ApiError:
+    return ApiError(413, f"the upload exceeds the limit of {limit / 2**20:g} MiB (SDP_MAX_UPLOAD_MB)", "file")
+
+
+async def receive_file(request: Request, limit: int, tmp_dir: Path) -> tuple[Path, str | None]:
+    """Stream the multipart field `file` into a temp file; (path, client file name)."""
+    mime, opts = parse_options_header(request.headers.get("content-type", ""))
+    boundary = opts.get(b"boundary")
+    if mime != b"multipart/form-data" or not boundary:
+        raise ApiError(
+            422, "expected a multipart/form-data body with the HDF5 file in the field 'file'", "file"
+        )
+    length = request.headers.get("content-length", "")
+    if length.isdigit() and int(length) > limit + MULTIPART_SLACK:
+        raise _too_large(limit)
+    tmp_dir.mkdir(parents=True, exist_ok=True)
+    fd, name = tempfile.mkstemp(prefix="upload-", suffix=".hdf5", dir=tmp_dir)
+    path = Path(name)
+    try:
+        with os.fdopen(fd, "wb") as out:
+            part = _FilePart(out, limit)
+            parser = MultipartParser(boundary, part.callbacks())  # type: ignore[arg-type]
+            received = 0
+            async for chunk in request.stream():
+                received += len(chunk)
+                if received > limit + MULTIPART_SLACK:
+                    raise _too_large(limit)
+                parser.write(chunk)
+            parser.finalize()
+    except _TooLarge:
+        path.unlink(missing_ok=True)
+        raise _too_large(limit) from None
+    except MultipartParseError as e:
+        path.unlink(missing_ok=True)
+        raise ApiError(422, f"malformed multipart body: {e}", "file") from None
+    except BaseException:
+        path.unlink(missing_ok=True)
+        raise
+    if not part.found:
+        path.unlink(missing_ok=True)
+        raise ApiError(422, "the multipart body has no field 'file' (the robomimic HDF5 file)", "file")
+    return path, part.filename
+
+
+@router.post(
+    "/datasets",
+    summary="Upload a demonstration dataset",
+    response_model=DatasetOut,
+    dependencies=[Authorized],
+    openapi_extra={"requestBody": UPLOAD_BODY},
+    responses=responses(*AUTH, 413, 422),
+)
+async def upload_dataset(request: Request, registry: RegistryDep, settings: SettingsDep) -> DatasetOut:
+    """Multipart field `file`: a robomimic HDF5 file. It is validated with the sdp reader (a malformed
+    file gets a 422 naming the problem) and stored by sha256: uploading the same file twice returns
+    the same id."""
+    limit = settings.max_upload_bytes
+    path, filename = await receive_file(request, limit, settings.data_dir / "uploads")
+    try:
+        info = await run_in_threadpool(registry.add_dataset_file, path, filename)
+    finally:
+        with contextlib.suppress(OSError):
+            path.unlink()
+    return dataset_out(info)
+
+
+@router.get("/datasets", summary="List datasets", response_model=list[DatasetOut])
+def list_datasets(registry: RegistryDep) -> list[DatasetOut]:
+    """Every uploaded dataset, newest first."""
+    return [dataset_out(d) for d in registry.list_datasets()]
+
+
+@router.get("/datasets/{id}", summary="One dataset", response_model=DatasetOut, responses=responses(404))
+def get_dataset(id: str, registry: RegistryDep) -> DatasetOut:
+    """A dataset's summary by id (sha256)."""
+    return dataset_out(registry.get_dataset(id))

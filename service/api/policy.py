@@ -1,0 +1,33 @@
+"""POST /policy/{task}/act: an action chunk for an observation history (micro-batched, cached)."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Path
+
+from service.api import AUTH, responses
+from service.deps import ActAuthorized, ServerDep
+from service.schemas import ActRequest, ActResponse
+
+router = APIRouter(prefix="/policy", tags=["policy"])
+
+
+@router.post(
+    "/{task}/act",
+    summary="Actions for an observation history",
+    response_model=ActResponse,
+    dependencies=[ActAuthorized],
+    responses=responses(*AUTH, 404, 422, 500),
+)
+async def act(
+    task: Annotated[str, Path(description="Task name.", examples=["lift"])],
+    body: ActRequest,
+    server: ServerDep,
+) -> dict[str, Any]:
+    """`obs` maps each of the task's keys to its last To frames, oldest first (a single frame is
+    repeated). Returns Ta actions. The same seed and the same version give the same actions, whether
+    or not the request was batched with others. 404: unknown task. 422: a missing key, wrong dims,
+    wrong history length, or NaN/inf, with `field` naming the key. 500: a stored artifact of this
+    task failed its integrity check (`artifact` names it); other tasks still serve."""
+    return await server.act(task, body.obs, body.seed)

@@ -1,0 +1,185 @@
+"""Tasks: list, inspect, learn (queue a stage), move the alias, evaluate, usage, export a bundle.
+
+Stages on one task are serialized: while a learn job for a task is queued or running, another one
+gets 409 naming it (so is a second base stage while the first has not finished). Retry when it is
+done, or cancel it.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Path, Query
+from fastapi.responses import Response
+
+from sdp.config import TASK_NAME_RE
+from sdp.data.types import DEFAULT_OBS_KEYS, canonical_obs_key
+from service.api import AUTH, responses
+from service.deps import Authorized, QueueDep, RegistryDep, SettingsDep
+from service.errors import ApiError
+from service.queue import BrokerUnavailable, JobQueue
+from service.registry import Registry
+from service.schemas import (
+    AliasOut,
+    AliasRequest,
+    EvaluateRequest,
+    JobAccepted,
+    LearnRequest,
+    TaskDetail,
+    TaskSummary,
+    UsageOut,
+)
+
+router = APIRouter(prefix="/tasks", tags=["tasks"])
+
+TaskName = Annotated[str, Path(description="Task name (letters, digits, '_' and '-').", examples=["lift"])]
+VersionQuery = Annotated[
+    int | None, Query(ge=1, le=2**31 - 1, description="A version; default: the current one.", examples=[1])
+]
+
+
+def queue_job(
+    registry: Registry, queue: JobQueue, kind: str, task: str, params: dict[str, Any]
+) -> JobAccepted:
+    """Create the job row, publish its message, and store the broker's task id."""
+    job_id = registry.create_job(kind, task, params)
+    try:
+        broker_id = queue.send(kind, job_id)
+    except BrokerUnavailable as e:
+        registry.finish_job(job_id, "failed", error=str(e))
+        raise ApiError(503, f"{e}; the job was not queued", None, job_id=job_id) from e
+    registry.set_broker_task_id(job_id, broker_id)
+    return JobAccepted(job_id=job_id, status="queued", kind=kind, task=task, params=params)
+
+
+@router.get("", summary="List tasks", response_model=list[TaskSummary])
+def list_tasks(registry: RegistryDep) -> list[dict[str, Any]]:
+    """Every registered task with the version it serves."""
+    return registry.list_tasks()
+
+
+@router.get("/{name}", summary="One task", response_model=TaskDetail, responses=responses(404))
+def get_task(name: TaskName, registry: RegistryDep) -> dict[str, Any]:
+    """Observation keys and dims, history and action lengths, versions, parameter counts, evaluations."""
+    return registry.task_detail(name)
+
+
+@router.post(
+    "/{name}/learn",
+    summary="Learn a task from a dataset (queues a stage)",
+    status_code=202,
+    response_model=JobAccepted,
+    dependencies=[Authorized],
+    responses=responses(*AUTH, 404, 409, 422, 503),
+)
+def learn(
+    name: TaskName, body: LearnRequest, registry: RegistryDep, queue: QueueDep, settings: SettingsDep
+) -> JobAccepted:
+    """Queue a learn job. `auto` runs a base stage on an empty registry and a continual stage
+    otherwise; learning an existing task again makes a new version. 404: unknown dataset.
+    422: an `obs_keys` entry the dataset lacks (named), or bad bounds. 409: continual/transfer with no
+    experts yet, or a stage for this task already queued or running."""
+    if not TASK_NAME_RE.match(name):
+        raise ApiError(422, f"task name {name!r} must match {TASK_NAME_RE.pattern}", "name")
+    dataset = registry.get_dataset(body.dataset)
+    if body.steps is not None and body.steps > settings.max_train_steps:
+        raise ApiError(422, f"steps must be at most {settings.max_train_steps}", "steps")
+    keys = [canonical_obs_key(k) for k in (body.obs_keys or DEFAULT_OBS_KEYS)]
+    for i, key in enumerate(keys):
+        if keys.index(key) != i:
+            raise ApiError(422, f"observation key {key!r} is given twice", f"obs_keys.{i}")
+        if key not in dataset.obs_dims:
+            raise ApiError(
+                422,
+                f"observation key {key!r} is not in the dataset; it has {sorted(dataset.obs_dims)}",
+                f"obs_keys.{i}" if body.obs_keys else "obs_keys",
+            )
+    mode = registry.resolve_mode(body.mode)
+    if mode != "base":
+        cfg = registry.trunk_config() or {}
+        if cfg.get("action_dim") not in (None, dataset.action_dim):
+            raise ApiError(
+                422,
+                f"the dataset's actions have {dataset.action_dim} dims, the registry's model {cfg['action_dim']}",
+                "dataset",
+            )
+    params = {
+        "mode": mode,
+        "requested_mode": body.mode,
+        "dataset": dataset.sha256,
+        "env": body.env or dataset.env_args.get("env_name"),
+        "obs_keys": keys,
+        "steps": body.steps,
+        "evaluate_episodes": body.evaluate_episodes,
+    }
+    return queue_job(registry, queue, "transfer" if mode == "transfer" else "learn", name, params)
+
+
+@router.put(
+    "/{name}/alias",
+    summary="Point the task at a version (rollback or pin)",
+    response_model=AliasOut,
+    dependencies=[Authorized],
+    responses=responses(*AUTH, 404, 422),
+)
+def set_alias(name: TaskName, body: AliasRequest, registry: RegistryDep) -> dict[str, Any]:
+    """/act serves the chosen version from now on; no version is ever deleted. 422 for a version the
+    task does not have."""
+    return registry.set_alias(name, body.version)
+
+
+@router.post(
+    "/{name}/evaluate",
+    summary="Evaluate the task in simulation (queues a job)",
+    status_code=202,
+    response_model=JobAccepted,
+    dependencies=[Authorized],
+    responses=responses(*AUTH, 404, 422, 503),
+)
+def evaluate(
+    name: TaskName, registry: RegistryDep, queue: QueueDep, body: EvaluateRequest | None = None
+) -> JobAccepted:
+    """Queue robosuite rollouts of the current (or given) version. The job's result is
+    `{"success_rate", "episodes": [...], ...}` and is stored with the version."""
+    body = body or EvaluateRequest()
+    detail = registry.task_detail(name)
+    version = body.version or detail["version"]
+    if body.version is not None and body.version not in [v["version"] for v in detail["versions"]]:
+        raise ApiError(422, f"task {name!r} has no version {body.version}", "version")
+    params = {
+        "version": version,
+        "episodes": body.episodes,
+        "max_steps": body.max_steps,
+        "seed": body.seed,
+        "env": detail["env"],
+    }
+    return queue_job(registry, queue, "evaluate", name, params)
+
+
+@router.get(
+    "/{name}/usage", summary="Expert usage per layer", response_model=UsageOut, responses=responses(404)
+)
+def usage(name: TaskName, registry: RegistryDep, version: VersionQuery = None) -> dict[str, Any]:
+    """How often each candidate expert is chosen (top-K frequency) and p(E | task), per layer."""
+    return registry.task_usage(name, version)
+
+
+@router.get(
+    "/{name}/export",
+    summary="Download the task's policy bundle",
+    response_class=Response,
+    responses={
+        200: {"content": {"application/zip": {}}, "description": "An sdp bundle (zip)."},
+        **responses(404, 500),
+    },
+)
+def export(name: TaskName, registry: RegistryDep, version: VersionQuery = None) -> Response:
+    """A zip with the task's trunk, candidate experts, router, obs encoder and normalizer:
+    `sdp.load_bundle(path)` runs it offline, without the service."""
+    data, v = registry.export_bundle(name, version)
+    filename = f"{name}-v{v}.sdp.zip"
+    return Response(
+        data,
+        media_type="application/zip",
+        headers={"Content-Disposition": f'attachment; filename="{filename}"', "X-SDP-Version": str(v)},
+    )

@@ -1,0 +1,54 @@
+"""Shared FastAPI dependencies, as `Annotated` aliases. The objects live on `app.state` (made by the
+app factory's lifespan), so nothing here touches settings or engines at import time."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Annotated
+
+from fastapi import Depends, Request
+from sqlalchemy.orm import Session
+
+from service.auth import require_act_token, require_token
+from service.metrics import Metrics
+from service.queue import JobQueue
+from service.registry import Registry
+from service.serving import PolicyServer
+from service.settings import Settings
+
+
+def get_settings(request: Request) -> Settings:
+    return request.app.state.settings
+
+
+def get_registry(request: Request) -> Registry:
+    return request.app.state.registry
+
+
+def get_session(request: Request) -> Iterator[Session]:
+    with request.app.state.registry.session_factory() as session:
+        yield session
+
+
+def get_server(request: Request) -> PolicyServer:
+    return request.app.state.server
+
+
+def get_queue(request: Request) -> JobQueue:
+    return request.app.state.queue
+
+
+def get_metrics(request: Request) -> Metrics:
+    return request.app.state.metrics
+
+
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+RegistryDep = Annotated[Registry, Depends(get_registry)]
+SessionDep = Annotated[Session, Depends(get_session)]
+ServerDep = Annotated[PolicyServer, Depends(get_server)]
+QueueDep = Annotated[JobQueue, Depends(get_queue)]
+MetricsDep = Annotated[Metrics, Depends(get_metrics)]
+
+# dependencies=[...] of endpoints
+Authorized = Depends(require_token)
+ActAuthorized = Depends(require_act_token)

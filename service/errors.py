@@ -1,0 +1,109 @@
+"""One JSON error body for every failure: `{"detail": "...", "field": "..."}`.
+
+`detail` says what was wrong and what was expected; `field` names the offending input (a body
+field such as `obs.object` or `steps`, a path parameter, or `Authorization`), or is null.
+Bad input is always a 4xx; a 5xx means a fault on the server's side (a corrupted artifact, a
+broker that is down), never a bad request.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from sdp.artifacts import IntegrityError as ArtifactIntegrityError
+from sdp.data.types import DatasetError
+from sdp.policy import ObsError
+from service.registry.types import GoldenMismatch, RegistryError
+
+log = logging.getLogger("sdp.service")
+
+
+class ApiError(Exception):
+    """An error with an HTTP status, raised by handlers and dependencies."""
+
+    def __init__(
+        self,
+        status: int,
+        detail: str,
+        field: str | None = None,
+        headers: dict[str, str] | None = None,
+        **extra: Any,
+    ):
+        super().__init__(detail)
+        self.status, self.detail, self.field, self.headers, self.extra = status, detail, field, headers, extra
+
+
+def error_response(
+    status: int, detail: str, field: str | None = None, headers: dict[str, str] | None = None, **extra: Any
+) -> JSONResponse:
+    body = {"detail": detail, "field": field, **extra}
+    return JSONResponse(jsonable_encoder(body), status_code=status, headers=headers)
+
+
+def artifact_label(message: str) -> str:
+    """sdp's IntegrityError messages start with the artifact's label: 'expert L0/#3: sha256 ...'."""
+    return message.split(":", 1)[0].strip()
+
+
+def _loc_field(loc: tuple[Any, ...]) -> str:
+    parts = [str(p) for p in loc]
+    if len(parts) > 1 and parts[0] in ("body", "query", "path", "header", "cookie"):
+        parts = parts[1:]
+    return ".".join(parts) or "body"
+
+
+async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
+    errors = exc.errors()
+    first = errors[0] if errors else {"loc": ("body",), "msg": "invalid request"}
+    field = _loc_field(tuple(first.get("loc", ("body",))))
+    detail = f"{field}: {first.get('msg', 'invalid value')}"
+    clean = [{"loc": list(e.get("loc", ())), "msg": e.get("msg"), "type": e.get("type")} for e in errors]
+    return error_response(422, detail, field, errors=clean)
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    @app.exception_handler(ApiError)
+    async def _api(request: Request, exc: ApiError) -> JSONResponse:
+        return error_response(exc.status, exc.detail, exc.field, exc.headers, **exc.extra)
+
+    @app.exception_handler(GoldenMismatch)
+    async def _golden(request: Request, exc: GoldenMismatch) -> JSONResponse:
+        return error_response(500, exc.message, None, check=exc.check)
+
+    @app.exception_handler(RegistryError)
+    async def _registry(request: Request, exc: RegistryError) -> JSONResponse:
+        return error_response(exc.status, exc.message, exc.field)
+
+    @app.exception_handler(DatasetError)
+    async def _dataset(request: Request, exc: DatasetError) -> JSONResponse:
+        return error_response(422, f"malformed dataset: {exc}", exc.field or "file")
+
+    @app.exception_handler(ObsError)
+    async def _obs(request: Request, exc: ObsError) -> JSONResponse:
+        return error_response(422, str(exc), exc.field or "obs")
+
+    @app.exception_handler(ArtifactIntegrityError)
+    async def _integrity(request: Request, exc: ArtifactIntegrityError) -> JSONResponse:
+        label = artifact_label(str(exc))
+        log.error("artifact integrity check failed: %s", exc)
+        return error_response(
+            500, f"artifact integrity check failed, nothing served from it: {exc}", None, artifact=label
+        )
+
+    app.add_exception_handler(RequestValidationError, _validation)  # type: ignore[arg-type]
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        return error_response(exc.status_code, str(exc.detail), None, getattr(exc, "headers", None))
+
+    @app.exception_handler(Exception)
+    async def _internal(request: Request, exc: Exception) -> JSONResponse:
+        log.exception("unhandled error on %s %s", request.method, request.url.path)
+        return error_response(500, f"internal server error ({type(exc).__name__})")

@@ -1,0 +1,92 @@
+"""Queueing jobs: a Celery *client* that sends tasks by name. The service never imports workers/.
+
+| job kind          | Celery task    | kwargs            |
+|-------------------|----------------|-------------------|
+| learn, transfer   | `sdp.learn`    | {"job_id": "..."} |
+| evaluate          | `sdp.evaluate` | {"job_id": "..."} |
+
+Everything else a worker needs (mode, dataset, steps, ...) is in the job row's params. The Celery
+task id is the job id, and is also stored on the job as `broker_task_id`.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+from service.settings import Settings, broker_settings
+
+LEARN_TASK = "sdp.learn"
+EVALUATE_TASK = "sdp.evaluate"
+TASK_FOR_KIND = {"learn": LEARN_TASK, "transfer": LEARN_TASK, "evaluate": EVALUATE_TASK}
+
+
+class BrokerUnavailable(RuntimeError):
+    """The broker cannot be reached: a server-side fault (503)."""
+
+
+class JobQueue:
+    """Sends job messages. The Celery app is built on first use (importing celery is slow)."""
+
+    def __init__(self, settings: Settings):
+        self.url, self.transport_options = broker_settings(settings)
+        self._celery: Any = None
+
+    @property
+    def celery(self) -> Any:
+        if self._celery is None:
+            from celery import Celery
+
+            app = Celery("sdp-service-client", broker=self.url, set_as_current=False)
+            app.conf.update(
+                broker_transport_options=self.transport_options,
+                broker_connection_retry_on_startup=False,
+                broker_connection_timeout=3,
+                task_serializer="json",
+                accept_content=["json"],
+            )
+            self._celery = app
+        return self._celery
+
+    def send(self, kind: str, job_id: str) -> str:
+        """Publish the job's message; returns the broker task id. BrokerUnavailable on failure."""
+        try:
+            result = self.celery.send_task(
+                TASK_FOR_KIND[kind],
+                kwargs={"job_id": job_id},
+                task_id=job_id,
+                retry=True,
+                retry_policy={
+                    "max_retries": 2,
+                    "interval_start": 0,
+                    "interval_step": 0.2,
+                    "interval_max": 0.5,
+                },
+            )
+        except Exception as e:  # noqa: BLE001 - kombu raises many kinds of connection errors
+            raise BrokerUnavailable(f"could not queue job {job_id} on the broker: {e}") from e
+        return str(result.id)
+
+    def ping(self) -> None:
+        """Raise BrokerUnavailable if the broker cannot be reached."""
+        if self.url.startswith("filesystem://"):
+            folder = Path(self.transport_options["data_folder_out"])
+            if not (folder.is_dir() and os.access(folder, os.W_OK)):
+                raise BrokerUnavailable(f"broker folder {folder} is missing or not writable")
+            return
+        try:
+            with self.celery.connection_for_write() as conn:
+                conn.ensure_connection(max_retries=1, interval_start=0, interval_step=0.2, timeout=2)
+        except Exception as e:  # noqa: BLE001
+            raise BrokerUnavailable(f"broker {self._safe_url()} is unreachable: {e}") from e
+
+    def _safe_url(self) -> str:
+        from kombu.utils.url import maybe_sanitize_url
+
+        return str(maybe_sanitize_url(self.url))
+
+    def close(self) -> None:
+        if self._celery is not None:
+            self._celery.close()
+            self._celery = None

@@ -1,0 +1,372 @@
+"""Request and response models of the HTTP API (they are the OpenAPI schema at /openapi.json)."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+SHA_EXAMPLE = "9f2c4e0a7d1b3c5e6f8091a2b3c4d5e6f708192a3b4c5d6e7f8091a2b3c4d5e6f"
+JOB_EXAMPLE = "3f2b8c1e-6a4d-4f0e-9b7a-2c5d8e1f0a3b"
+OBS_KEYS_EXAMPLE = {"object": 10, "robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2}
+SEED_MAX = 2**63 - 1
+
+
+class Request(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+# -- errors ----------------------------------------------------------------------------------------
+class ErrorBody(BaseModel):
+    """Every error response has this shape."""
+
+    detail: str = Field(
+        description="What was wrong, and what was expected.",
+        examples=["steps: Input should be greater than or equal to 1"],
+    )
+    field: str | None = Field(
+        default=None,
+        description="The offending input (body field, path parameter or header), if any.",
+        examples=["steps"],
+    )
+    model_config = ConfigDict(extra="allow", json_schema_extra={"additionalProperties": True})
+
+
+# -- datasets --------------------------------------------------------------------------------------
+class DatasetOut(BaseModel):
+    id: str = Field(
+        description="sha256 of the uploaded file: pass it as `dataset` to /learn.", examples=[SHA_EXAMPLE]
+    )
+    n_demos: int = Field(description="Demonstrations (data/demo_*) in the file.", examples=[50])
+    n_samples: int = Field(description="Time steps over all demonstrations.", examples=[4821])
+    obs_keys: dict[str, int] = Field(
+        description="Low-dim observation keys and their dims.", examples=[OBS_KEYS_EXAMPLE]
+    )
+    action_dim: int = Field(description="Action dimension.", examples=[7])
+    env_args: dict[str, Any] = Field(
+        description="robomimic env_args of the file (env name, kwargs).",
+        examples=[{"env_name": "Lift", "type": 1}],
+    )
+    filename: str | None = Field(
+        default=None, description="Name of the uploaded file.", examples=["lift.hdf5"]
+    )
+    size_bytes: int = Field(description="File size in bytes.", examples=[1048576])
+    created_at: datetime = Field(description="When the file was first uploaded (UTC).")
+
+
+# -- tasks -----------------------------------------------------------------------------------------
+class LearnRequest(Request):
+    dataset: str = Field(
+        min_length=1,
+        max_length=128,
+        description="Dataset id (sha256) from POST /datasets.",
+        examples=[SHA_EXAMPLE],
+    )
+    mode: Literal["auto", "continual", "transfer"] = Field(
+        default="auto",
+        description="auto: a base stage on an empty registry, continual otherwise. continual: k new experts per "
+        "layer plus the task's router and obs encoder. transfer: only the router and obs encoder.",
+        examples=["auto"],
+    )
+    env: str | None = Field(
+        default=None,
+        max_length=128,
+        description="robosuite env name for evaluation; default from the dataset's env_args.",
+        examples=["Lift"],
+    )
+    obs_keys: list[str] | None = Field(
+        default=None,
+        min_length=1,
+        max_length=64,
+        description="Observation keys to use; null: object, robot0_eef_pos, robot0_eef_quat, robot0_gripper_qpos. "
+        "`object-state` is accepted for `object`.",
+        examples=[["object", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos"]],
+    )
+    steps: int | None = Field(
+        default=None,
+        ge=1,
+        le=1_000_000,
+        description="Optimizer steps; null: the worker's default.",
+        examples=[3000],
+    )
+    evaluate_episodes: int | None = Field(
+        default=None,
+        ge=0,
+        le=1000,
+        description="Simulation episodes to evaluate after training; null or 0: none.",
+        examples=[20],
+    )
+
+
+class JobAccepted(BaseModel):
+    job_id: str = Field(
+        description="Id of the queued job: follow it with GET /jobs/{id}.", examples=[JOB_EXAMPLE]
+    )
+    status: str = Field(description="The job's status (queued).", examples=["queued"])
+    kind: str = Field(description="learn, transfer or evaluate.", examples=["learn"])
+    task: str = Field(description="The task.", examples=["lift"])
+    params: dict[str, Any] = Field(
+        description="What the worker will do (resolved mode, dataset, steps, ...).",
+        examples=[{"mode": "base", "steps": 3000}],
+    )
+
+
+class ParamsOut(BaseModel):
+    total: int = Field(
+        description="Parameters of the whole model the version was trained in.", examples=[2_400_000]
+    )
+    active: int = Field(
+        description="Parameters used per token for this task (top-K experts).", examples=[900_000]
+    )
+    trainable: int = Field(description="Parameters its stage trained.", examples=[12_000])
+
+
+class EvaluationOut(BaseModel):
+    id: int = Field(description="Evaluation id.", examples=[1])
+    job_id: str = Field(description="The evaluate job that made it.", examples=[JOB_EXAMPLE])
+    task: str = Field(description="Task.", examples=["lift"])
+    version: int = Field(description="Router version evaluated.", examples=[1])
+    episodes: int = Field(description="Episodes run.", examples=[50])
+    success_rate: float = Field(description="Share of successful episodes.", examples=[0.82])
+    ci95: list[float] = Field(description="Wilson 95% interval of the success rate.", examples=[[0.69, 0.9]])
+    created_at: datetime = Field(description="When it was stored (UTC).")
+
+
+class VersionOut(BaseModel):
+    version: int = Field(description="Version number (1, 2, ...).", examples=[1])
+    current: bool = Field(description="Whether the task's alias points here.", examples=[True])
+    stage: str = Field(
+        description="Stage that made it: base, continual, transfer or fft.", examples=["continual"]
+    )
+    job_id: str = Field(description="The learn job that made it.", examples=[JOB_EXAMPLE])
+    dataset: str | None = Field(
+        description="sha256 of the dataset it was trained on.", examples=[SHA_EXAMPLE]
+    )
+    trunk: str = Field(description="sha256 of the trunk it runs on.", examples=[SHA_EXAMPLE])
+    params: ParamsOut
+    candidates: list[int] = Field(description="Candidate experts per layer.", examples=[[12, 12, 12, 12]])
+    created_at: datetime = Field(description="When it was registered (UTC).")
+
+
+class TaskSummary(BaseModel):
+    name: str = Field(description="Task name.", examples=["lift"])
+    env: str | None = Field(description="robosuite env name.", examples=["Lift"])
+    obs_keys: dict[str, int] = Field(
+        description="Observation keys and dims of the latest version.", examples=[OBS_KEYS_EXAMPLE]
+    )
+    action_dim: int = Field(description="Action dimension.", examples=[7])
+    version: int | None = Field(description="The version /act serves.", examples=[2])
+    n_versions: int = Field(description="Versions registered.", examples=[2])
+    created_at: datetime = Field(description="When the task was first registered (UTC).")
+
+
+class TaskDetail(BaseModel):
+    name: str = Field(description="Task name.", examples=["lift"])
+    env: str | None = Field(description="robosuite env name.", examples=["Lift"])
+    obs_keys: dict[str, int] = Field(
+        description="Observation keys /act needs, with their dims.", examples=[OBS_KEYS_EXAMPLE]
+    )
+    action_dim: int = Field(description="Action dimension.", examples=[7])
+    n_obs_steps: int | None = Field(description="To: frames of history /act takes per key.", examples=[2])
+    n_action_steps: int | None = Field(description="Ta: actions /act returns.", examples=[8])
+    version: int = Field(description="The version /act serves.", examples=[1])
+    versions: list[VersionOut] = Field(description="Every version, oldest first.")
+    params: ParamsOut
+    evaluations: list[EvaluationOut] = Field(description="Evaluations of any version, newest first.")
+    created_at: datetime = Field(description="When the task was first registered (UTC).")
+
+
+class AliasRequest(Request):
+    version: int = Field(ge=1, le=2**31 - 1, description="The version the task should serve.", examples=[1])
+
+
+class AliasOut(BaseModel):
+    task: str = Field(description="Task.", examples=["lift"])
+    version: int = Field(description="The version it serves now.", examples=[1])
+    previous: int | None = Field(description="The version it served before.", examples=[2])
+
+
+class EvaluateRequest(Request):
+    episodes: int = Field(default=50, ge=1, le=1000, description="Simulation episodes.", examples=[50])
+    max_steps: int | None = Field(
+        default=None,
+        ge=1,
+        le=100_000,
+        description="Step cap per episode; null: the task's own.",
+        examples=[400],
+    )
+    seed: int = Field(
+        default=0,
+        ge=0,
+        le=2**31 - 1,
+        description="Seed of the evaluation (episode i's placement depends on it).",
+        examples=[0],
+    )
+    version: int | None = Field(
+        default=None,
+        ge=1,
+        le=2**31 - 1,
+        description="Version to evaluate; null: the current one.",
+        examples=[None],
+    )
+
+
+class ExpertUsage(BaseModel):
+    id: int = Field(description="Expert id.", examples=[3])
+    frequency: float = Field(description="Share of top-K selections on the task's data.", examples=[0.21])
+    p: float = Field(description="Mean router probability p(E | task).", examples=[0.18])
+
+
+class LayerUsage(BaseModel):
+    layer: int = Field(description="MoE layer.", examples=[0])
+    experts: list[ExpertUsage] = Field(description="The router's candidates, in candidate order.")
+
+
+class UsageOut(BaseModel):
+    task: str = Field(description="Task.", examples=["lift"])
+    version: int = Field(description="Version the statistics belong to.", examples=[1])
+    layers: list[LayerUsage] = Field(description="Per layer, how often each candidate expert is chosen.")
+
+
+# -- policy ----------------------------------------------------------------------------------------
+class ActRequest(BaseModel):
+    """Lenient on purpose: extra fields are ignored, so robots may send more than this."""
+
+    obs: dict[str, Any] = Field(
+        description="Observation history: key -> the last To frames, oldest first ([[...], ...]), or a single frame "
+        "([...], repeated To times as at an episode's start). Keys the task does not use are ignored; "
+        "`object-state` is accepted for `object`.",
+        examples=[
+            {
+                "object": [[0.0] * 10, [0.0] * 10],
+                "robot0_eef_pos": [[0.0, 0.0, 1.0], [0.0, 0.0, 1.0]],
+                "robot0_eef_quat": [[0.0, 0.0, 0.0, 1.0], [0.0, 0.0, 0.0, 1.0]],
+                "robot0_gripper_qpos": [[0.02, -0.02], [0.02, -0.02]],
+            }
+        ],
+    )
+    seed: int | None = Field(
+        default=None,
+        ge=0,
+        le=SEED_MAX,
+        description="Noise seed: same seed and version, same actions. Null: random.",
+        examples=[0],
+    )
+
+
+class ActResponse(BaseModel):
+    task: str = Field(description="Task.", examples=["lift"])
+    version: int = Field(description="Router version that computed the actions.", examples=[1])
+    seed: int = Field(description="The seed used (the random one when the request sent null).", examples=[0])
+    actions: list[list[float]] = Field(
+        description="Ta actions of Da numbers, to execute in order.", examples=[[[0.0] * 7] * 8]
+    )
+
+
+# -- experts ---------------------------------------------------------------------------------------
+class ExpertOut(BaseModel):
+    id: int = Field(description="Expert id (the same id exists in every layer).", examples=[4])
+    layer: int = Field(description="MoE layer.", examples=[0])
+    sha256: str = Field(description="sha256 of the expert's safetensors blob.", examples=[SHA_EXAMPLE])
+    size_bytes: int = Field(description="Blob size.", examples=[526336])
+    job_id: str = Field(description="The job that trained it.", examples=[JOB_EXAMPLE])
+    stage: str = Field(description="Stage kind that made it.", examples=["continual"])
+    datasets: list[str] = Field(
+        description="Datasets (sha256) its stage trained on.", examples=[[SHA_EXAMPLE]]
+    )
+    trunk: str = Field(description="Trunk it works with.", examples=[SHA_EXAMPLE])
+    parent_trunk: str | None = Field(
+        description="Trunk its stage started from (null for a base stage).", examples=[SHA_EXAMPLE]
+    )
+    created_at: datetime = Field(description="When it was registered (UTC).")
+
+
+class ExpertLayer(BaseModel):
+    layer: int = Field(description="MoE layer.", examples=[0])
+    sha256: str = Field(description="sha256 of the blob.", examples=[SHA_EXAMPLE])
+    size_bytes: int = Field(description="Blob size.", examples=[526336])
+
+
+class Lineage(BaseModel):
+    job_id: str = Field(description="The job that trained it.", examples=[JOB_EXAMPLE])
+    stage: str = Field(description="Stage kind.", examples=["continual"])
+    datasets: list[str] = Field(description="Datasets its stage trained on.", examples=[[SHA_EXAMPLE]])
+    trunk: str = Field(description="Trunk it works with.", examples=[SHA_EXAMPLE])
+    parent_trunk: str | None = Field(description="Trunk its stage started from.", examples=[SHA_EXAMPLE])
+    bank: list[int] = Field(description="Expert ids made in the same stage.", examples=[[8, 9, 10, 11]])
+    created_at: datetime = Field(description="When it was registered (UTC).")
+
+
+class RouterLayerRef(BaseModel):
+    layer: int = Field(description="MoE layer.", examples=[0])
+    frequency: float = Field(
+        description="Share of this router's top-K selections that go to the expert.", examples=[0.12]
+    )
+
+
+class RouterRef(BaseModel):
+    task: str = Field(description="Task.", examples=["can"])
+    version: int = Field(description="Router version.", examples=[1])
+    current: bool = Field(description="Whether it is the task's served version.", examples=[True])
+    layers: list[RouterLayerRef] = Field(description="Per layer, how often it selects the expert.")
+
+
+class ExpertDetail(BaseModel):
+    id: int = Field(description="Expert id.", examples=[4])
+    layers: list[ExpertLayer] = Field(description="The expert's blob in every layer.")
+    lineage: Lineage
+    candidate_of: list[RouterRef] = Field(description="Router versions that may select it.")
+    selected_by: list[RouterRef] = Field(description="Router versions that do select it (frequency > 0).")
+
+
+# -- jobs ------------------------------------------------------------------------------------------
+class JobProgress(BaseModel):
+    step: int | None = Field(default=None, description="Steps done.", examples=[1200])
+    total_steps: int | None = Field(default=None, description="Steps in all.", examples=[3000])
+    loss: float | None = Field(
+        default=None, description="Mean loss since the previous report.", examples=[0.071]
+    )
+    model_config = ConfigDict(extra="allow", json_schema_extra={"additionalProperties": True})
+
+
+class JobOut(BaseModel):
+    id: str = Field(description="Job id.", examples=[JOB_EXAMPLE])
+    kind: str = Field(description="learn, transfer or evaluate.", examples=["learn"])
+    task: str = Field(description="Task.", examples=["lift"])
+    status: Literal["queued", "running", "succeeded", "failed", "cancelled"] = Field(
+        description="Status.", examples=["running"]
+    )
+    progress: JobProgress
+    history: list[dict[str, Any]] = Field(
+        description="Loss history: [{step, loss, samples_per_s}], for plots.",
+        examples=[[{"step": 25, "loss": 0.9}]],
+    )
+    params: dict[str, Any] = Field(
+        description="What the job does.", examples=[{"mode": "continual", "steps": 3000}]
+    )
+    result: dict[str, Any] | None = Field(
+        description="Result when it succeeded (evaluate: success_rate, episodes, ...).", examples=[None]
+    )
+    error: str | None = Field(description="Why it failed or was cancelled.", examples=[None])
+    cancel_requested: bool = Field(
+        description="A cancel was requested (a running job stops at its next check).", examples=[False]
+    )
+    attempts: int = Field(description="Times a worker started it.", examples=[1])
+    broker_task_id: str | None = Field(description="Celery task id of its message.", examples=[JOB_EXAMPLE])
+    created_at: datetime = Field(description="Queued at (UTC).")
+    started_at: datetime | None = Field(description="First started at (UTC).")
+    finished_at: datetime | None = Field(description="Ended at (UTC).")
+
+
+# -- health ----------------------------------------------------------------------------------------
+class Health(BaseModel):
+    status: str = Field(description="ok", examples=["ok"])
+
+
+class Ready(BaseModel):
+    status: str = Field(description="ok, or unavailable (with status 503).", examples=["ok"])
+    checks: dict[str, str] = Field(
+        description="database and broker: ok, or what is wrong.",
+        examples=[{"database": "ok", "broker": "ok"}],
+    )

@@ -1,0 +1,292 @@
+"""Serving `/policy/{task}/act`: an LRU cache of assembled policies and a micro-batcher per policy.
+
+- Cache: keyed by (task, router version). A policy is assembled from only that task's artifacts
+  (trunk, its candidate experts, router, obs encoder, normalizer), so its cost does not grow as other
+  tasks and experts join the registry. Concurrent misses for one key assemble it once.
+- Batching is continuous: a request that finds the policy idle runs at once, alone; requests that
+  arrive while a batch runs are gathered into the next batch (up to `batch_max_size`;
+  `batch_max_wait_ms` > 0 also waits that long for a batch to fill).
+- Exactness: each request's diffusion noise is drawn from its own seed
+  (`torch.Generator().manual_seed(seed)`), and every row of `predict_action` is independent of the
+  batch it is computed in (sdp/nn.py), so a batched request returns exactly what it returns alone,
+  and exactly `predict_action(obs, task, generator=torch.Generator().manual_seed(seed))`.
+- A corrupted artifact fails only the tasks that use it: nothing is cached for them, and every
+  request for them gets a 500 naming the artifact.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import queue
+import secrets
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable
+from concurrent.futures import Future
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from starlette.concurrency import run_in_threadpool
+
+from sdp.artifacts import IntegrityError as ArtifactIntegrityError
+from sdp.config import TaskSpec
+from sdp.data.types import canonicalize_obs
+from sdp.policy import ObsError, SparseDiffusionPolicy
+from service.metrics import Metrics
+from service.registry import Registry
+from service.settings import Settings
+
+SEED_MAX = 2**63 - 1
+
+
+def prepare_obs(spec: TaskSpec, n_obs_steps: int, obs: dict[str, Any]) -> dict[str, torch.Tensor]:
+    """JSON observations -> {key: (1, To, D) float32}. Keys the task does not use are ignored;
+    `object-state` is `object`; a single frame is repeated To times. ObsError names the field."""
+    canon = canonicalize_obs(obs)
+    To = n_obs_steps
+    out = {}
+    for key, dim in spec.obs_dims.items():
+        where = f"obs.{key}"
+        if key not in canon:
+            wanted = ", ".join(f"{k} ({d})" for k, d in spec.obs_dims.items())
+            raise ObsError(f"observation key {key!r} is missing: task {spec.name!r} uses {wanted}", where)
+        try:
+            arr = np.asarray(canon[key], dtype=np.float32)
+        except (TypeError, ValueError, OverflowError):
+            arr = None
+        if arr is None or arr.ndim not in (1, 2) or arr.shape[-1] != dim:
+            got = "a ragged or non-numeric value" if arr is None else f"shape {list(arr.shape)}"
+            raise ObsError(
+                f"obs[{key!r}] must be the last {To} frames of {dim} numbers each, oldest first "
+                f"(shape [{To}, {dim}]), or a single frame of {dim} numbers; got {got}",
+                where,
+            )
+        if arr.ndim == 1:
+            arr = arr[None]
+        if arr.shape[0] == 1 and To > 1:
+            arr = np.repeat(arr, To, axis=0)
+        if arr.shape[0] != To:
+            raise ObsError(
+                f"obs[{key!r}] must hold the last {To} frames (or a single frame), got {arr.shape[0]}", where
+            )
+        if not np.isfinite(arr).all():
+            raise ObsError(f"obs[{key!r}] contains NaN or inf (or a number too large for float32)", where)
+        out[key] = torch.from_numpy(np.ascontiguousarray(arr))[None]  # (1, To, D)
+    return out
+
+
+@dataclass
+class _Request:
+    obs: dict[str, torch.Tensor]  # key -> (1, To, D)
+    noise: torch.Tensor  # (1, H, Da)
+    future: Future[torch.Tensor] = field(default_factory=Future)
+
+
+class Batcher:
+    """One thread per policy that computes queued requests in batches (see the module docstring)."""
+
+    def __init__(
+        self,
+        policy: SparseDiffusionPolicy,
+        task: str,
+        max_batch: int,
+        max_wait_s: float = 0.0,
+        observe: Callable[[int, float], None] | None = None,
+    ):
+        self.policy, self.task = policy, task
+        self.max_batch, self.max_wait_s = max_batch, max_wait_s
+        self.observe = observe
+        self.batches = 0
+        self.largest_batch = 0
+        self._q: queue.SimpleQueue[_Request | None] = queue.SimpleQueue()
+        self._lock = threading.Lock()
+        self._closed = False
+        self._running = False
+
+    def submit(self, obs: dict[str, torch.Tensor], noise: torch.Tensor) -> Future[torch.Tensor]:
+        req = _Request(obs, noise)
+        with self._lock:
+            self._q.put(req)
+            if self._closed:  # a late request to an evicted policy: serve it, then stop again
+                self._q.put(None)
+            if not self._running:
+                self._running = True
+                threading.Thread(target=self._run, name=f"sdp-batcher-{self.task}", daemon=True).start()
+        return req.future
+
+    def close(self) -> None:
+        """Finish what is queued, then stop the thread."""
+        with self._lock:
+            self._closed = True
+            self._q.put(None)
+
+    def _next_batch(self, first: _Request) -> tuple[list[_Request], bool]:
+        batch, closing = [first], False
+        deadline = time.monotonic() + self.max_wait_s
+        while len(batch) < self.max_batch:
+            try:
+                nxt = self._q.get_nowait()
+            except queue.Empty:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    break
+                try:
+                    nxt = self._q.get(timeout=remaining)
+                except queue.Empty:
+                    break
+            if nxt is None:
+                closing = True
+                break
+            batch.append(nxt)
+        return batch, closing
+
+    def _stop_if_idle(self) -> bool:
+        with self._lock:
+            if self._q.empty():
+                self._running = False
+                return True
+            return False
+
+    def _run(self) -> None:
+        while True:
+            first = self._q.get()
+            if first is None:
+                if self._stop_if_idle():
+                    return
+                continue
+            batch, closing = self._next_batch(first)
+            self._compute([r for r in batch if r.future.set_running_or_notify_cancel()])
+            if closing and self._stop_if_idle():
+                return
+
+    def _compute(self, batch: list[_Request]) -> None:
+        if not batch:
+            return
+        t0 = time.perf_counter()
+        try:
+            obs = {k: torch.cat([r.obs[k] for r in batch]) for k in batch[0].obs}  # (B, To, D)
+            noise = torch.cat([r.noise for r in batch])  # (B, H, Da)
+            with torch.inference_mode():
+                actions = self.policy.predict_action(obs, self.task, noise=noise)  # (B, Ta, Da)
+        except BaseException as e:  # noqa: BLE001 - every waiter must hear of it
+            for r in batch:
+                r.future.set_exception(e)
+            return
+        self.batches += 1
+        self.largest_batch = max(self.largest_batch, len(batch))
+        if self.observe is not None:
+            self.observe(len(batch), time.perf_counter() - t0)
+        for i, r in enumerate(batch):
+            r.future.set_result(actions[i])
+
+
+@dataclass
+class ServedPolicy:
+    task: str
+    version: int
+    policy: SparseDiffusionPolicy
+    spec: TaskSpec
+    batcher: Batcher
+
+
+class PolicyServer:
+    """The policy cache and the batchers. `act` is what the endpoint awaits."""
+
+    def __init__(self, registry: Registry, settings: Settings, metrics: Metrics):
+        self.registry, self.settings, self.metrics = registry, settings, metrics
+        self._cache: OrderedDict[tuple[str, int], ServedPolicy] = OrderedDict()
+        self._loading: dict[tuple[str, int], Future[ServedPolicy]] = {}
+        self._lock = threading.Lock()
+
+    # -- cache ------------------------------------------------------------------------------------
+    def get(self, task: str, version: int) -> ServedPolicy:
+        key = (task, version)
+        with self._lock:
+            served = self._cache.get(key)
+            if served is not None:
+                self._cache.move_to_end(key)
+                self.metrics.cache_hits.inc()
+                return served
+            pending = self._loading.get(key)
+            owner = pending is None
+            if pending is None:
+                pending = self._loading[key] = Future()
+        if not owner:
+            self.metrics.cache_hits.inc()
+            return pending.result()
+        self.metrics.cache_misses.inc()
+        try:
+            served = self._assemble(task, version)
+        except BaseException as e:
+            with self._lock:
+                del self._loading[key]
+            pending.set_exception(e)
+            raise
+        evicted = []
+        with self._lock:
+            self._cache[key] = served
+            del self._loading[key]
+            while len(self._cache) > self.settings.policy_cache_size:
+                evicted.append(self._cache.popitem(last=False)[1])
+            self.metrics.cache_size.set(len(self._cache))
+        for old in evicted:
+            old.batcher.close()
+        pending.set_result(served)
+        return served
+
+    def _assemble(self, task: str, version: int) -> ServedPolicy:
+        try:
+            policy, v = self.registry.task_policy(task, version)
+        except ArtifactIntegrityError:
+            self.metrics.integrity_failures.labels(task).inc()
+            raise
+        hist, lat = self.metrics.batch_size.labels(task), self.metrics.batch_latency.labels(task)
+
+        def observe(n: int, seconds: float) -> None:
+            hist.observe(n)
+            lat.observe(seconds)
+
+        s = self.settings
+        batcher = Batcher(policy, task, s.batch_max_size, s.batch_max_wait_ms / 1000.0, observe)
+        return ServedPolicy(task, v, policy, policy.tasks[task], batcher)
+
+    def cached(self) -> list[tuple[str, int]]:
+        with self._lock:
+            return list(self._cache)
+
+    def clear(self) -> None:
+        with self._lock:
+            old = list(self._cache.values())
+            self._cache.clear()
+            self.metrics.cache_size.set(0)
+        for served in old:
+            served.batcher.close()
+
+    close = clear
+
+    # -- acting -----------------------------------------------------------------------------------
+    def _prepare(
+        self, task: str, obs: dict[str, Any], seed: int | None
+    ) -> tuple[ServedPolicy, dict[str, torch.Tensor], torch.Tensor, int]:
+        version = self.registry.current_version(task)
+        served = self.get(task, version)
+        x = prepare_obs(served.spec, served.policy.cfg.n_obs_steps, obs)
+        seed = secrets.randbelow(SEED_MAX) if seed is None else seed
+        cfg = served.policy.cfg
+        noise = torch.randn((1, cfg.horizon, cfg.action_dim), generator=torch.Generator().manual_seed(seed))
+        return served, x, noise, seed
+
+    async def act(self, task: str, obs: dict[str, Any], seed: int | None) -> dict[str, Any]:
+        """{"task", "version", "seed", "actions": (Ta, Da) as lists} for one observation history."""
+        served, x, noise, seed = await run_in_threadpool(self._prepare, task, obs, seed)
+        actions = await asyncio.wrap_future(served.batcher.submit(x, noise))
+        return {"task": task, "version": served.version, "seed": seed, "actions": actions.tolist()}
+
+    def act_sync(self, task: str, obs: dict[str, Any], seed: int | None) -> dict[str, Any]:
+        """`act` without an event loop (benchmarks, tests)."""
+        served, x, noise, seed = self._prepare(task, obs, seed)
+        actions = served.batcher.submit(x, noise).result()
+        return {"task": task, "version": served.version, "seed": seed, "actions": actions.tolist()}
