@@ -136,7 +136,7 @@ class TrainConfig:
     ema_decay: float = 0.995  # EMA of trainable params; 0 disables. Warmed up as min(decay, (1+s)/(10+s))
     seed: int = 0  # seeds parameters of new parts, batch sampling and diffusion noise
     device: str = "auto"  # "auto" picks CUDA when present, else CPU
-    bf16: bool = True  # bf16 autocast (CPU with AMX, or CUDA); weights and optimizer stay fp32
+    bf16: bool = False  # bf16 autocast; measured slower for SDP on CPU (train_throughput.py), use on CUDA
     val_fraction: float = 0.1  # demos held out for validation loss
     progress_every: int = 25  # steps between progress callbacks
     num_threads: int | None = None  # torch intra-op threads (None leaves torch's default)

@@ -246,8 +246,9 @@ class MoELayer(nn.Module):
         src[dest] = order // K  # token feeding each buffer row
         buf = torch.cat([xf, xf.new_zeros(1, d)]).index_select(0, src)  # (total, d)
         dev = xf.device.type
-        # grouped_mm is not covered by autocast: under autocast, run the experts in its dtype too.
-        dt = torch.get_autocast_dtype(dev) if torch.is_autocast_enabled(dev) else xf.dtype
+        # grouped_mm is not covered by autocast. On CUDA run the experts in the autocast dtype too; on
+        # CPU bf16 grouped_mm made training 2.3x slower (benchmarks/train_throughput.py), so fp32.
+        dt = torch.get_autocast_dtype(dev) if dev == "cuda" and torch.is_autocast_enabled(dev) else xf.dtype
         buf = buf.to(dt)
         outs = []
         for bi, c0, c1 in self._plan(task):
