@@ -1,0 +1,131 @@
+# The scaled-out layout: PostgreSQL registry, Redis broker, a one-shot migration, the API, and
+# workers that scale independently. Run from the repository root:
+#
+#   docker compose -f docker/compose.yaml up -d --build
+#   docker compose -f docker/compose.yaml up -d --scale worker=4      # more workers
+#   SDP_URL=http://127.0.0.1:8000 sdp tasks                            # the CLI, from the host
+#
+# Every setting is an SDP_* variable (docs/scaling.md lists them). Change the passwords for
+# anything but a laptop, and set SDP_API_TOKENS before exposing the API.
+
+name: sdp
+
+x-sdp-image: &sdp-image
+  image: sdp-service:latest
+  build:
+    context: ..
+    dockerfile: docker/Dockerfile
+    args:
+      BASE_IMAGE: python:3.11-slim-bookworm
+      TORCH_INDEX_URL: https://download.pytorch.org/whl/cpu
+
+x-sdp-env: &sdp-env
+  SDP_DATABASE_URL: postgresql://sdp:sdp@postgres:5432/sdp
+  SDP_BROKER_URL: redis://redis:6379/0
+  SDP_DATA_DIR: /data
+
+services:
+  postgres:
+    image: postgres:16
+    environment:
+      POSTGRES_USER: sdp
+      POSTGRES_PASSWORD: sdp
+      POSTGRES_DB: sdp
+    volumes:
+      - pg-data:/var/lib/postgresql/data
+    healthcheck:
+      test: ["CMD-SHELL", "pg_isready -U sdp -d sdp"]
+      interval: 5s
+      timeout: 5s
+      retries: 30
+    restart: unless-stopped
+
+  redis:
+    image: redis:7
+    # append-only: queued jobs survive a Redis restart
+    command: ["redis-server", "--appendonly", "yes"]
+    volumes:
+      - redis-data:/data
+    healthcheck:
+      test: ["CMD", "redis-cli", "ping"]
+      interval: 5s
+      timeout: 5s
+      retries: 30
+    restart: unless-stopped
+
+  migrate:
+    <<: *sdp-image
+    command: ["db", "upgrade"]
+    environment:
+      <<: *sdp-env
+    depends_on:
+      postgres:
+        condition: service_healthy
+    restart: "no"
+
+  api:
+    <<: *sdp-image
+    command: ["serve", "--no-worker", "--host", "0.0.0.0", "--port", "8000"]
+    environment:
+      <<: *sdp-env
+      SDP_API_TOKENS: ${SDP_API_TOKENS:-}
+      SDP_POLICY_CACHE_SIZE: "16"
+      SDP_BATCH_MAX_SIZE: "32"
+      SDP_BATCH_MAX_WAIT_MS: "0"
+    ports:
+      - "8000:8000"
+    volumes:
+      - api-data:/data
+    depends_on:
+      migrate:
+        condition: service_completed_successfully
+      postgres:
+        condition: service_healthy
+      redis:
+        condition: service_healthy
+    healthcheck:
+      test:
+        - CMD
+        - python
+        - -c
+        - "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=5)"
+      interval: 15s
+      timeout: 10s
+      start_period: 60s
+      retries: 3
+    restart: unless-stopped
+
+  worker:
+    <<: *sdp-image
+    command: ["worker", "--concurrency", "1"]
+    environment:
+      <<: *sdp-env
+      SDP_EVAL_WORKERS: "2"
+    deploy:
+      replicas: 2
+    depends_on:
+      migrate:
+        condition: service_completed_successfully
+      postgres:
+        condition: service_healthy
+      redis:
+        condition: service_healthy
+    healthcheck:
+      # this container's worker answers a broker ping (node names end in @<container hostname>)
+      test:
+        - CMD-SHELL
+        - celery -A workers.celery_app inspect ping --timeout 10 --json | grep -q "@$$(cat /etc/hostname)\""
+      interval: 60s
+      timeout: 45s
+      start_period: 120s
+      retries: 3
+    # stopping is a warm shutdown: a running job may finish within this grace period; after it the
+    # container is killed, and another worker's lost-job check (SDP_STALE_AFTER_S) queues the job
+    # again (registration is idempotent by job id)
+    stop_grace_period: 60s
+    restart: unless-stopped
+
+volumes:
+  pg-data:
+  redis-data:
+  api-data:

@@ -1,0 +1,169 @@
+"""The `sdp` client commands against a real `sdp serve` (with its worker), and their errors: each API
+error class (401, 403, 404, 422, unreachable) is one line on stderr and a non-zero exit code."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import sdp
+from service.cli import app
+from tests.cli.conftest import TOKEN, Learned, Served, free_port, run_cli
+
+LIFT_OBS = {"object": 10, "robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2}
+
+
+def error_line(stderr: str) -> str:
+    """The whole of stderr, which must be exactly one line."""
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1, f"expected one error line, got:\n{stderr}"
+    assert "Traceback" not in stderr
+    return lines[0]
+
+
+# -- the happy path ------------------------------------------------------------------------------
+
+
+def test_learn_uploads_trains_and_reports_the_version(learned: Learned) -> None:
+    out = learned.result.stdout
+    assert "uploaded lift.hdf5: 2 demos" in out
+    assert "queued job" in out and "mode base" in out
+    assert "lift: version 1 (base stage)" in out and "now served" in out
+    assert "parameters: total " in out and "active " in out and "trainable " in out
+
+
+def test_tasks_and_task(served: Served, learned: Learned) -> None:
+    res = run_cli("tasks", "--url", served.url)
+    assert res.exit_code == 0 and "lift" in res.stdout and "Lift" in res.stdout
+    res = run_cli("tasks", "--json", "--url", served.url)
+    (task,) = json.loads(res.stdout)
+    assert task["name"] == "lift" and task["version"] == 1 and task["obs_keys"] == LIFT_OBS
+    res = run_cli("task", "lift", "--url", served.url)
+    assert res.exit_code == 0
+    assert "serves version 1" in res.stdout and "To=2" in res.stdout and "base" in res.stdout
+
+
+def test_jobs_and_job(served: Served, learned: Learned) -> None:
+    res = run_cli("jobs", "--json", "--task", "lift", "--url", served.url)
+    learn = next(j for j in json.loads(res.stdout) if j["kind"] == "learn")
+    assert learn["status"] == "succeeded" and learn["progress"]["step"] == 6
+    res = run_cli("jobs", "--url", served.url)
+    assert res.exit_code == 0 and learn["id"] in res.stdout  # the whole id, never truncated
+    res = run_cli("job", learn["id"], "--url", served.url)
+    assert res.exit_code == 0
+    assert "learn lift, succeeded" in res.stdout and "version 1 (base stage)" in res.stdout
+
+
+def test_export_writes_a_bundle_that_runs_offline(served: Served, learned: Learned, tmp_path: Path) -> None:
+    out = tmp_path / "lift.sdp.zip"
+    res = run_cli("export", "lift", "--out", str(out), "--url", served.url)
+    assert res.exit_code == 0, res.output
+    assert f"wrote lift bundle to {out}" in res.stdout
+    policy = sdp.load_bundle(out)
+    actions = policy({k: np.zeros((2, d), np.float32) for k, d in LIFT_OBS.items()})
+    assert actions.shape == (8, 7)
+
+
+def test_act_prints_actions_and_is_deterministic_per_seed(
+    served: Served, learned: Learned, tmp_path: Path
+) -> None:
+    obs = tmp_path / "obs.json"
+    obs.write_text(json.dumps({k: [[0.1] * d, [0.2] * d] for k, d in LIFT_OBS.items()}))
+    first = run_cli("act", "lift", "--obs", str(obs), "--seed", "3", "--url", served.url)
+    second = run_cli("act", "lift", "--obs", str(obs), "--seed", "3", "--url", served.url)
+    assert first.exit_code == 0, first.output
+    a, b = json.loads(first.stdout), json.loads(second.stdout)
+    assert a["version"] == 1 and np.asarray(a["actions"]).shape == (8, 7)
+    assert a["actions"] == b["actions"]
+
+
+def test_alias_pins_a_version(served: Served, learned: Learned) -> None:
+    res = run_cli("alias", "lift", "1", "--url", served.url)
+    assert res.exit_code == 0 and "lift now serves version 1" in res.stdout
+
+
+def test_evaluate_prints_the_success_rate_with_its_interval(served: Served, learned: Learned) -> None:
+    res = run_cli("evaluate", "lift", "--episodes", "1", "--max-steps", "8", "--url", served.url)
+    assert res.exit_code == 0, res.output
+    assert "queued evaluation job" in res.stdout
+    assert "lift v1: success rate 0.0% (0/1 episodes), 95% interval 0.0-79.3%" in res.stdout
+
+
+# -- errors: one line, non-zero exit ---------------------------------------------------------------
+
+
+def test_404_unknown_task(served: Served) -> None:
+    res = run_cli("task", "nope", "--url", served.url)
+    assert res.exit_code == 1
+    assert error_line(res.stderr) == "error: 404 unknown task 'nope'"
+    res = run_cli("evaluate", "nope", "--url", served.url)
+    assert res.exit_code == 1 and error_line(res.stderr).startswith("error: 404 ")
+
+
+def test_422_names_the_field(served: Served, learned: Learned, tmp_path: Path) -> None:
+    obs = tmp_path / "bad.json"
+    frames = {k: [[0.0] * d] * 2 for k, d in LIFT_OBS.items()}
+    frames["object"] = [[0.0] * 9] * 2
+    obs.write_text(json.dumps(frames))
+    res = run_cli("act", "lift", "--obs", str(obs), "--url", served.url)
+    assert res.exit_code == 1
+    line = error_line(res.stderr)
+    assert line.startswith("error: 422 obs['object'] must be the last 2 frames of 10 numbers each"), line
+    assert "got shape [2, 9]" in line
+    res = run_cli("alias", "lift", "99", "--url", served.url)
+    assert res.exit_code == 1
+    assert error_line(res.stderr) == "error: 422 task 'lift' has no version 99; it has [1]"
+
+
+def test_401_without_a_token_and_403_with_a_wrong_one(token_url: str, lift_hdf5: Path) -> None:
+    res = run_cli("learn", "lift", "--dataset", str(lift_hdf5), "--url", token_url, env={"SDP_TOKEN": None})
+    assert res.exit_code == 1
+    assert error_line(res.stderr) == (
+        "error: 401 this call needs an API token: send 'Authorization: Bearer <token>'"
+    )
+    res = run_cli("learn", "lift", "--dataset", str(lift_hdf5), "--url", token_url, "--token", "wrong")
+    assert res.exit_code == 1
+    assert error_line(res.stderr) == "error: 403 the API token is not valid"
+    # reads need no token; SDP_TOKEN is sent when it is set
+    assert run_cli("tasks", "--url", token_url, env={"SDP_TOKEN": None}).exit_code == 0
+    res = run_cli("alias", "lift", "1", "--url", token_url, env={"SDP_TOKEN": TOKEN})
+    assert error_line(res.stderr) == "error: 404 unknown task 'lift'"  # authorized, then not found
+
+
+def test_unreachable_service_names_the_url() -> None:
+    url = f"http://127.0.0.1:{free_port()}"
+    res = run_cli("tasks", "--url", url)
+    assert res.exit_code == 1
+    line = error_line(res.stderr)
+    assert line.startswith(f"error: cannot reach the sdp service at {url}: ")
+
+
+def test_missing_dataset_file(served: Served, tmp_path: Path) -> None:
+    res = run_cli("learn", "lift", "--dataset", str(tmp_path / "nope.hdf5"), "--url", served.url)
+    assert res.exit_code == 1
+    assert error_line(res.stderr) == f"error: dataset file {tmp_path / 'nope.hdf5'} does not exist"
+
+
+# -- help ------------------------------------------------------------------------------------------
+
+CLIENT_COMMANDS = ["learn", "evaluate", "jobs", "job", "cancel", "tasks", "task", "alias", "export", "act"]
+
+
+@pytest.mark.parametrize("command", ["serve", *CLIENT_COMMANDS])
+def test_every_command_explains_itself(command: str) -> None:
+    res = run_cli(command, "--help")
+    assert res.exit_code == 0
+    assert "Example" in res.stdout
+    assert f"sdp {command}" in res.stdout
+
+
+def test_every_option_has_help() -> None:
+    import typer.main
+
+    group = typer.main.get_group(app)
+    for name in ["serve", *CLIENT_COMMANDS]:
+        for param in group.commands[name].params:
+            assert getattr(param, "help", None) or param.param_type_name == "argument", (name, param.name)
