@@ -47,7 +47,7 @@ class APIError(ClientError):
 
     def _message(self) -> str:
         detail = " ".join(self.detail.split())  # one line, whatever the server sent
-        if self.field and not _mentions(detail, self.field):
+        if self.status == 422 and self.field and not _mentions(detail, self.field):  # bad input: name it
             detail = f"{self.field}: {detail}"
         return f"{self.status} {detail}"
 
