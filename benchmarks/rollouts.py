@@ -1,11 +1,14 @@
 """Evaluator throughput: rollouts per second with 2 worker processes vs 1, measured in one run.
 
-    .venv/bin/python benchmarks/rollouts.py [--task lift] [--episodes 24] [--workers 2]
+    .venv/bin/python benchmarks/rollouts.py [--task can] [--episodes 16] [--workers 2] [--repeats 3]
 
 Drives the scripted demonstrator through `sdp.sim.evaluate.evaluate` (the same callable interface a
 learned policy uses). Wall time includes starting the worker processes (spawn, robosuite import, env
-build), so the ratio is what a user of `evaluate(workers=N)` gets. Prints a Markdown table and
-writes benchmarks/results/rollouts.json.
+build), so the ratio is what a user of `evaluate(workers=N)` gets. The two settings are run in
+alternation `--repeats` times and each keeps its best run, which filters out bursts of load from
+other tenants of a shared machine; every run is kept in the JSON with the CPU time the rest of the
+machine used meanwhile and the hypervisor's steal time (Linux).
+Prints a Markdown table and writes benchmarks/results/rollouts.json.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ import functools
 import json
 import os
 import platform
+import resource
 import sys
 import time
 from pathlib import Path
@@ -27,59 +31,101 @@ from sdp.sim.scripted import make_scripted_policy  # noqa: E402
 OUT = Path(__file__).resolve().parent / "results" / "rollouts.json"
 
 
+def _cpu_jiffies() -> tuple[int, int] | None:
+    """(busy, steal) jiffies of the whole machine so far, from /proc/stat (Linux only)."""
+    try:
+        f = [int(x) for x in Path("/proc/stat").read_text().splitlines()[0].split()[1:9]]
+    except (OSError, IndexError, ValueError):
+        return None
+    user, nice, system, _idle, _iowait, irq, softirq, steal = f
+    return user + nice + system + irq + softirq, steal
+
+
+def _cpu_seconds() -> float:
+    own = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)  # joined worker processes
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+def run_once(task: str, episodes: int, workers: int, seed: int) -> dict:
+    factory = functools.partial(make_scripted_policy, task)
+    jif0, cpu0 = _cpu_jiffies(), _cpu_seconds()
+    res = evaluate(policy_factory=factory, task=task, episodes=episodes, seed=seed, workers=workers)
+    jif1, cpu1 = _cpu_jiffies(), _cpu_seconds()
+    steps = sum(e.steps for e in res.episodes)
+    hz = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+    busy = steal = None
+    if jif0 is not None and jif1 is not None:
+        busy, steal = (jif1[0] - jif0[0]) / hz, (jif1[1] - jif0[1]) / hz
+    return {
+        "workers": workers,
+        "episodes": res.n_episodes,
+        "successes": res.successes,
+        "steps": steps,
+        "wall_time_s": res.wall_time,
+        "rollouts_per_s": res.n_episodes / res.wall_time,
+        "steps_per_s": steps / res.wall_time,
+        "cpu_s": cpu1 - cpu0,  # this benchmark's own CPU time, workers included
+        # CPU time the rest of the machine used meanwhile (other tenants), and hypervisor steal
+        "others_cpu_s": None if busy is None else max(0.0, busy - (cpu1 - cpu0)),
+        "steal_s": steal,
+        "signature": [(e.seed, e.success, e.steps) for e in res.episodes],
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--task", default="lift")
-    ap.add_argument("--episodes", type=int, default=24)
+    ap.add_argument("--task", default="can")
+    ap.add_argument("--episodes", type=int, default=16)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args()
 
-    factory = functools.partial(make_scripted_policy, args.task)
-    rows = []
-    for workers in (1, args.workers):
-        res = evaluate(
-            policy_factory=factory, task=args.task, episodes=args.episodes, seed=args.seed, workers=workers
-        )
-        steps = sum(e.steps for e in res.episodes)
-        rows.append(
-            {
-                "workers": workers,
-                "episodes": res.n_episodes,
-                "successes": res.successes,
-                "steps": steps,
-                "wall_time_s": res.wall_time,
-                "rollouts_per_s": res.n_episodes / res.wall_time,
-                "steps_per_s": steps / res.wall_time,
-                "episode_signature": [(e.seed, e.success, e.steps) for e in res.episodes],
-            }
-        )
-    base, par = rows
+    runs = []
+    for _ in range(args.repeats):
+        for workers in (1, args.workers):
+            runs.append(run_once(args.task, args.episodes, workers, args.seed))
+            r = runs[-1]
+            print(
+                f"workers={workers}: {r['wall_time_s']:.1f} s, others' CPU {r['others_cpu_s']} s, "
+                f"steal {r['steal_s']} s",
+                file=sys.stderr,
+            )
+    best = {
+        w: max((r for r in runs if r["workers"] == w), key=lambda r: r["rollouts_per_s"])
+        for w in (1, args.workers)
+    }
+    base, par = best[1], best[args.workers]
     ratio = par["rollouts_per_s"] / base["rollouts_per_s"]
-    same = base["episode_signature"] == par["episode_signature"]
-    print(f"task {args.task}, {args.episodes} episodes, {os.cpu_count()} CPUs")
+    same = all(r["signature"] == runs[0]["signature"] for r in runs)
+    print(f"task {args.task}, {args.episodes} episodes, {os.cpu_count()} CPUs, best of {args.repeats}")
     print()
-    print("| workers | episodes | successes | env steps | wall time (s) | rollouts/s | steps/s |")
-    print("|---|---|---|---|---|---|---|")
-    for r in rows:
+    print(
+        "| workers | episodes | successes | env steps | wall time (s) | rollouts/s | steps/s | CPU steal (s) |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
+    for r in (base, par):
+        steal = "n/a" if r["steal_s"] is None else f"{r['steal_s']:.1f}"
         print(
             f"| {r['workers']} | {r['episodes']} | {r['successes']} | {r['steps']} | {r['wall_time_s']:.1f} "
-            f"| {r['rollouts_per_s']:.3f} | {r['steps_per_s']:.0f} |"
+            f"| {r['rollouts_per_s']:.3f} | {r['steps_per_s']:.0f} | {steal} |"
         )
     print()
-    print(f"speed-up {args.workers} vs 1 workers: {ratio:.2f}x (identical episodes: {same})")
-    for r in rows:
-        r.pop("episode_signature")
+    print(f"speed-up {args.workers} vs 1 workers: {ratio:.2f}x (identical episodes in every run: {same})")
+    for r in runs:
+        r.pop("signature")
     meta = {
         "date": time.strftime("%Y-%m-%d %H:%M:%S"),
         "machine": platform.platform(),
         "cpus": os.cpu_count(),
         "task": args.task,
         "seed": args.seed,
+        "repeats": args.repeats,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    result = {"meta": meta, "results": rows, "speedup": ratio, "identical_episodes": same}
+    result = {"meta": meta, "best": [base, par], "runs": runs, "speedup": ratio, "identical_episodes": same}
     args.out.write_text(json.dumps(result, indent=2) + "\n")
 
 

@@ -152,9 +152,12 @@ def _open(src: PathOrFile) -> h5py.File:
     if isinstance(src, str | os.PathLike):
         if not os.path.exists(src):
             raise DatasetError(f"no such file: {os.fspath(src)}", field="file")
-        size = os.path.getsize(src)
-        with open(src, "rb") as fh:
-            head = fh.read(8)
+        try:
+            size = os.path.getsize(src)
+            with open(src, "rb") as fh:
+                head = fh.read(8)
+        except OSError as exc:
+            raise DatasetError(f"cannot read {os.fspath(src)}: {exc.strerror or exc}", field="file") from exc
     else:
         pos = src.tell()
         src.seek(0, io.SEEK_END)

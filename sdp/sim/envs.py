@@ -151,7 +151,7 @@ def make_env_from_args(env_args: dict[str, Any], seed: int | None = None) -> Sim
         "env_name": env_args["env_name"],
         "env_version": env_args.get("env_version", ENV_VERSION),
         "type": 1,
-        "env_kwargs": {**kwargs, "robots": kwargs["robots"]},
+        "env_kwargs": kwargs,
     }
     return SimEnv(env, out_args)
 

@@ -12,14 +12,17 @@ policy gives identical results with workers=1 and workers=4.
 
 from __future__ import annotations
 
+import contextlib
 import inspect
 import logging
 import multiprocessing as mp
 import os
+import queue
 import sys
 import time
+import traceback
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
@@ -131,9 +134,10 @@ def evaluate(
 ) -> EvalResult:
     """Roll a policy out for `episodes` episodes of `task` and report per-episode and overall success.
 
-    With workers=1, `policy` (or `policy_factory()`) runs in this process. With workers>1, each of
-    `workers` spawned processes builds its own policy from `policy_factory`, a picklable zero-arg
-    callable (e.g. a module-level function or a functools.partial of one). `video_path` records
+    `workers` is the number of processes rolling out, this one included. This process uses `policy`
+    (or `policy_factory()`); with workers>1, each of the workers-1 spawned processes builds its own
+    from `policy_factory`, a picklable zero-arg callable (e.g. a module-level function or a
+    functools.partial of one), with torch (if it imports it) limited to one thread. `video_path` records
     episode `video_episode` (default: `trace_episode`, else 0) as mp4, or PNG frames if no mp4
     writer works; it needs an offscreen GL context (MUJOCO_GL=egl).
     """
@@ -153,24 +157,23 @@ def evaluate(
     job = _Job(spec.name, seed, max_steps, trace_episode, video, video_episode)
 
     t0 = time.perf_counter()
-    results: list[tuple[EpisodeResult, list[dict[str, Any]] | None, str | None]] = []
+    results: list[_Outcome] = []
     n_success = 0
+
+    def collect(outcome: _Outcome) -> None:
+        nonlocal n_success
+        results.append(outcome)
+        n_success += outcome[0].success
+        if progress:
+            progress(len(results), episodes, n_success)
+
     workers = min(workers, episodes)
     if workers == 1:
         runner = _Runner(job, policy if policy is not None else policy_factory())  # type: ignore[misc]
         for i in range(episodes):
-            results.append(runner.run(i))
-            n_success += results[-1][0].success
-            if progress:
-                progress(len(results), episodes, n_success)
+            collect(runner.run(i))
     else:
-        ctx = mp.get_context("spawn")
-        with ctx.Pool(workers, initializer=_init_worker, initargs=(job, policy_factory)) as pool:
-            for res in pool.imap_unordered(_run_in_worker, range(episodes), chunksize=1):
-                results.append(res)
-                n_success += res[0].success
-                if progress:
-                    progress(len(results), episodes, n_success)
+        _run_parallel(job, policy, policy_factory, episodes, workers, collect)  # type: ignore[arg-type]
     results.sort(key=lambda r: r[0].index)
     trace = next((r[1] for r in results if r[1] is not None), None)
     video = next((r[2] for r in results if r[2] is not None), None)
@@ -215,8 +218,10 @@ class _Runner:
         t0 = time.perf_counter()
         ep_seed = episode_seed(job.seed, index)
         obs = env.reset(ep_seed)
-        if self._reset is not None:
-            self._reset(seed=ep_seed) if self._reset_takes_seed else self._reset()
+        if self._reset_takes_seed:
+            self._reset(seed=ep_seed)  # type: ignore[misc]
+        elif self._reset is not None:
+            self._reset()
         history = {k: deque([_f32(v)] * self.n_obs, maxlen=self.n_obs) for k, v in obs.items()}
         tracing = self._trace is not None and index == job.trace_episode
         trace: list[dict[str, Any]] | None = [] if tracing else None
@@ -232,7 +237,7 @@ class _Runner:
                 expected = f"(Ta, {env.action_dim})"
                 raise ValueError(f"policy returned actions of shape {chunk.shape}, expected {expected}")
             if trace is not None:
-                trace.append({"step": steps, **self._trace(frames)})  # type: ignore[misc]
+                trace.append({"step": steps, **_jsonable(self._trace(frames))})  # type: ignore[misc]
             for action in chunk:
                 obs, _, success = env.step(action)
                 steps += 1
@@ -251,6 +256,17 @@ def _f32(v: np.ndarray) -> np.ndarray:
     return np.asarray(v, dtype=np.float32).reshape(-1)
 
 
+def _jsonable(x: Any) -> Any:
+    """numpy arrays and scalars inside dicts/lists -> plain Python, so traces serialize as JSON."""
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray | np.generic):
+        return x.tolist()
+    return x
+
+
 def _accepts(fn: Callable[..., Any], name: str) -> bool:
     try:
         params = inspect.signature(fn).parameters
@@ -261,22 +277,105 @@ def _accepts(fn: Callable[..., Any], name: str) -> bool:
 
 # -- worker processes --------------------------------------------------------------------------------
 
-_RUNNER: _Runner | None = None
+_Outcome = tuple[EpisodeResult, list[dict[str, Any]] | None, str | None]
 
 
-def _init_worker(job: _Job, factory: Callable[[], Policy]) -> None:
-    global _RUNNER
-    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+def _run_parallel(
+    job: _Job,
+    policy: Policy | None,
+    factory: Callable[[], Policy],
+    episodes: int,
+    workers: int,
+    collect: Callable[[_Outcome], None],
+) -> None:
+    """Run episodes in `workers` processes in all: this one plus workers-1 spawned ones.
+
+    Every process claims the next episode index from a shared counter, so the work balances itself
+    and this process starts rolling out while the others are still importing robosuite.
+    """
+    ctx = mp.get_context("spawn")
+    counter = ctx.Value("i", 0)  # the next unclaimed episode index
+    out = ctx.Queue()
+    with _single_threaded_children():
+        procs = [
+            ctx.Process(target=_worker_main, args=(job, factory, counter, episodes, out), daemon=True)
+            for _ in range(workers - 1)
+        ]
+        for proc in procs:
+            proc.start()
+    done = 0
+
+    def drain(block: bool) -> None:
+        nonlocal done
+        while done < episodes:
+            try:
+                msg = out.get(timeout=1.0) if block else out.get_nowait()
+            except queue.Empty:
+                if not block:
+                    return
+                if not any(p.is_alive() for p in procs) and out.empty():
+                    raise RuntimeError(
+                        "an evaluation worker process died before finishing its episode"
+                    ) from None
+                continue
+            if msg[0] == "error":
+                raise RuntimeError(f"episode {msg[1]} failed in a worker process:\n{msg[2]}")
+            collect(msg[1])
+            done += 1
+
+    try:
+        runner = _Runner(job, policy if policy is not None else factory())
+        while (index := _claim(counter, episodes)) is not None:
+            collect(runner.run(index))
+            done += 1
+            drain(block=False)
+        drain(block=True)
+    finally:
+        for proc in procs:
+            proc.join(timeout=10)
+            if proc.is_alive():
+                proc.terminate()
+
+
+def _claim(counter: Any, episodes: int) -> int | None:
+    with counter.get_lock():
+        index = int(counter.value)
+        if index >= episodes:
+            return None
+        counter.value = index + 1
+    return index
+
+
+@contextlib.contextmanager
+def _single_threaded_children() -> Iterator[None]:
+    """Children inherit the environment when they start: one BLAS/OpenMP thread each."""
+    saved = {v: os.environ.get(v) for v in THREAD_VARS}
+    for var in THREAD_VARS:
         os.environ.setdefault(var, "1")
-    policy = factory()
-    if "torch" in sys.modules:
-        sys.modules["torch"].set_num_threads(1)
-    _RUNNER = _Runner(job, policy)
+    try:
+        yield
+    finally:
+        for var, value in saved.items():
+            if value is None:
+                os.environ.pop(var, None)
+            else:
+                os.environ[var] = value
 
 
-def _run_in_worker(index: int) -> tuple[EpisodeResult, list[dict[str, Any]] | None, str | None]:
-    assert _RUNNER is not None, "worker not initialised"
-    return _RUNNER.run(index)
+THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
+
+
+def _worker_main(job: _Job, factory: Callable[[], Policy], counter: Any, episodes: int, out: Any) -> None:
+    index = -1
+    try:
+        policy = factory()
+        if "torch" in sys.modules:
+            sys.modules["torch"].set_num_threads(1)
+        runner = _Runner(job, policy)
+        while (index := _claim(counter, episodes)) is not None:
+            out.put(("ok", runner.run(index)))
+    except BaseException:
+        out.put(("error", index, traceback.format_exc()))
 
 
 # -- video -------------------------------------------------------------------------------------------

@@ -203,6 +203,9 @@ def test_not_hdf5_empty_and_missing_files(tmp_path):
         read_demos(io.BytesIO(b"PK\x03\x04 zip file"))
     with pytest.raises(DatasetError, match="no such file"):
         read_demos(tmp_path / "nope.hdf5")
+    with pytest.raises(DatasetError, match="cannot read") as err:
+        read_demos(tmp_path)  # a directory
+    assert err.value.field == "file"
     truncated = tmp_path / "truncated.hdf5"
     write_demos(truncated, _demoset())
     truncated.write_bytes(truncated.read_bytes()[:600])

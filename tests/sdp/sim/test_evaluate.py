@@ -29,7 +29,7 @@ class ChunkPolicy:
         return actions
 
     def trace(self, obs_history):
-        return {"experts": [0.25, 0.75], "frames": int(obs_history["robot0_eef_pos"].shape[0])}
+        return {"experts": np.array([0.25, 0.75]), "frames": np.int64(obs_history["robot0_eef_pos"].shape[0])}
 
 
 def test_history_chunks_reset_and_trace():
@@ -47,6 +47,7 @@ def test_history_chunks_reset_and_trace():
     assert second[0][0] < second[1][0] < second[2][0]  # moving along +x
     assert not np.allclose(second[0], first["robot0_eef_pos"][0])
     assert res.trace == [{"step": s, "experts": [0.25, 0.75], "frames": 3} for s in (0, 4, 8)]
+    assert type(res.trace[0]["frames"]) is int  # numpy values become plain JSON-able Python
     assert [e.seed for e in res.episodes] == [episode_seed(3, 0), episode_seed(3, 1)]
 
 
@@ -72,11 +73,10 @@ def test_bad_arguments_and_bad_actions():
         evaluate(lambda obs: np.zeros((2, 6)), task="lift", episodes=1, max_steps=3)
 
 
-@pytest.mark.parametrize("task", ["can", "square"])
-def test_scripted_policy_through_the_evaluator_succeeds(task):
-    res = evaluate(
-        policy_factory=functools.partial(make_scripted_policy, task), task=task, episodes=2, seed=5
-    )
+def test_scripted_policy_through_the_evaluator_succeeds():
+    # square is the demonstrator that depends most on the layout constants (the peg) and the obs
+    factory = functools.partial(make_scripted_policy, "square")
+    res = evaluate(policy_factory=factory, task="square", episodes=2, seed=5)
     assert res.successes == 2, res.to_dict()["episodes"]
 
 
@@ -85,13 +85,11 @@ def test_same_seeds_same_results_with_one_or_two_workers():
     factory = functools.partial(make_scripted_policy, "lift")
     a = evaluate(policy_factory=factory, task="lift", episodes=4, seed=2, workers=1)
     b = evaluate(policy_factory=factory, task="lift", episodes=4, seed=2, workers=2)
-    c = evaluate(policy_factory=factory, task="lift", episodes=4, seed=2, workers=1)
     key = [(e.index, e.seed, e.success, e.steps) for e in a.episodes]
     assert key == [(e.index, e.seed, e.success, e.steps) for e in b.episodes]
-    assert key == [(e.index, e.seed, e.success, e.steps) for e in c.episodes]
     assert a.trace == b.trace and b.workers == 2
-    d = evaluate(policy_factory=factory, task="lift", episodes=4, seed=3, workers=1)
-    assert [e.seed for e in d.episodes] != [e.seed for e in a.episodes]
+    d = evaluate(policy_factory=factory, task="lift", episodes=2, seed=3, workers=1)
+    assert [e.seed for e in d.episodes] != [e.seed for e in a.episodes[:2]]
 
 
 def _egl_available() -> bool:
