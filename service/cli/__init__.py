@@ -21,6 +21,7 @@ def _register() -> None:
     import service.cli.serve  # noqa: F401
     import service.cli.task_cmds  # noqa: F401
     from service.cli import db, demos  # noqa: F401
+    from service.cli import worker  # noqa: F401
 
 
 def main() -> None:

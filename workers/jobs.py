@@ -1,0 +1,220 @@
+"""The job bodies: load from the registry, call sdp, register the result.
+
+`execute(job_id, send)` is what a Celery task runs: it claims the job, runs `learn` or `evaluate`,
+and ends the job row as succeeded, failed (with a clear error) or cancelled. Nothing reaches the
+registry's artifacts before `register_stage`, one transaction at the very end, so a job that
+fails, is cancelled or is killed leaves them exactly as they were.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import time
+from collections.abc import Callable, Iterator
+from typing import Any
+
+from celery.exceptions import SoftTimeLimitExceeded
+
+from sdp.bundle import load_bundle
+from sdp.config import ModelConfig, TrainConfig
+from sdp.data.types import DatasetError
+from sdp.pipeline import run_stage
+from sdp.sim.evaluate import evaluate as run_rollouts
+from sdp.train import Cancelled
+from service.registry import JobInfo, NotFound, RegistryError
+from workers.runtime import DatabaseUnavailable, Monitor, Runtime, claim, log, lost_error, runtime
+
+Send = Callable[[str, str], str | None]  # (kind, job id) -> broker task id
+
+DEFAULT_EVAL_EPISODES = 10
+
+
+def execute(job_id: str, send: Send, rt: Runtime | None = None) -> str:
+    """Run a delivered job to its end. Returns the job's final status, or "skipped" when this
+    delivery must not run it (see workers.runtime.claim). Raises DatabaseUnavailable when the
+    registry stays unreachable (the Celery task then retries)."""
+    rt = rt or runtime()
+    reg = rt.registry
+    try:
+        job = rt.retry(lambda: reg.get_job(job_id), "reading the job")
+    except NotFound:
+        log.error("job %s is not in the registry; dropping its message", job_id)
+        return "skipped"
+    why = claim(job, rt.ws)
+    if why is not None:
+        log.info("job %s: not run by this delivery, %s", job_id, why)
+        return "skipped"
+    if job.status == "running" and job.attempts >= rt.ws.max_attempts:
+        rt.retry(lambda: reg.finish_job(job_id, "failed", error=lost_error(job.attempts)), "ending the job")
+        return "failed"
+    if not rt.retry(lambda: reg.mark_running(job_id), "starting the job"):
+        return "skipped"
+    monitor = Monitor(rt, job_id).start()
+    status, result, error = "failed", None, None
+    try:
+        body = evaluate if job.kind == "evaluate" else learn
+        result = body(rt, job, monitor, send)
+        status = "succeeded"
+    except Cancelled as e:
+        status, error = "cancelled", str(e) or "cancelled"
+    except SoftTimeLimitExceeded:
+        error = f"the job ran past its time limit of {rt.ws.job_time_limit_s:.0f} s (SDP_JOB_TIME_LIMIT_S)"
+    except DatabaseUnavailable:
+        raise
+    except Exception as e:
+        log.exception("job %s failed", job_id)
+        error = describe(e)
+    finally:
+        monitor.stop()
+    rt.retry(lambda: reg.finish_job(job_id, status, result=result, error=error), "ending the job")
+    log.info("job %s %s%s", job_id, status, f": {error}" if error else "")
+    return status
+
+
+def describe(e: BaseException) -> str:
+    """A one-line error a user can act on."""
+    if isinstance(e, RegistryError):
+        return f"{e.message} (field: {e.field})" if e.field else e.message
+    if isinstance(e, DatasetError):
+        return f"dataset: {e}"
+    return f"{type(e).__name__}: {e}"
+
+
+# -- learn: base, continual, multitask (one task per job), transfer -----------------------------------
+def train_config(rt: Runtime, steps: int | None) -> TrainConfig:
+    """TrainConfig() defaults, then SDP_TRAIN_CONFIG, then the job's `steps`. Progress callbacks come
+    every step; the Monitor throttles the writes."""
+    fields = {**rt.ws.train_config_overrides, "progress_every": 1}
+    if steps:
+        fields.update(steps=int(steps), epochs=None)
+    return TrainConfig(**fields)
+
+
+def learn(rt: Runtime, job: JobInfo, monitor: Monitor, send: Send) -> dict[str, Any]:
+    reg, p, task = rt.registry, job.params, job.task
+    mode = "transfer" if job.kind == "transfer" else str(p.get("mode") or "auto")
+    obs_keys = p.get("obs_keys") or None
+    monitor.write({"phase": "loading"})
+    demos = rt.demos(p["dataset"], obs_keys)
+    policy, lib = rt.library_policy(task, mode, ModelConfig(**rt.ws.model_config_overrides))
+    n_new = {"base": policy.cfg.n_experts, "continual": policy.cfg.n_new_experts}.get(lib.mode, 0)
+    ids = rt.retry(lambda: reg.allocate_expert_ids(job.id, n_new), "allocating expert ids") if n_new else []
+    cfg = train_config(rt, p.get("steps"))
+    monitor.write({"phase": "training", "step": 0, "total_steps": cfg.steps, "stage": lib.mode})
+    t0 = time.perf_counter()
+    stage = run_stage(
+        policy,
+        lib.mode,
+        {task: demos},
+        cfg,
+        obs_keys={task: obs_keys},
+        envs={task: p.get("env")},
+        new_expert_ids=ids or None,
+        progress=monitor.train_progress,
+        should_cancel=monitor.should_cancel,
+    )
+    if monitor.should_cancel():  # asked during the last step or the statistics: still nothing registered
+        raise Cancelled(f"cancelled after training, before registration (step {stage.train.steps})")
+    monitor.write({"phase": "registering"})
+    record = rt.retry(
+        lambda: reg.register_stage(job.id, stage.outputs, {task: p["dataset"]}, lib.parent_trunk),
+        "registering the stage",
+    )
+    rec = stage.outputs.tasks[0]
+    result: dict[str, Any] = {
+        "stage": record.stage,
+        "task": task,
+        "version": record.tasks.get(task),
+        "experts": record.experts,
+        "trunk": record.trunk_sha,
+        "params": rec.params,
+        "steps": stage.train.steps,
+        "final_loss": stage.train.final_loss,
+        "val_loss": stage.train.val_loss.get(task),
+        "train_wall_s": round(stage.train.wall_s, 2),
+        "wall_s": round(time.perf_counter() - t0, 2),
+        "samples_per_s": round(stage.train.samples_per_s, 2),
+        "golden_check": record.golden_check,
+    }
+    episodes = p.get("evaluate_episodes")
+    if episodes:
+        eval_id = rt.retry(
+            lambda: reg.create_job(
+                "evaluate", task, {"episodes": int(episodes), "version": result["version"], "after": job.id}
+            ),
+            "queueing the evaluation",
+        )
+        task_id = send("evaluate", eval_id)
+        if task_id:
+            rt.retry(lambda: reg.set_broker_task_id(eval_id, task_id), "queueing the evaluation")
+        result["evaluate_job"] = eval_id
+    return result
+
+
+# -- evaluate: robosuite rollouts of one router version ---------------------------------------------
+@contextlib.contextmanager
+def children_allowed() -> Iterator[None]:
+    """Let this process start rollout processes (multiprocessing, spawn) inside a Celery prefork child.
+
+    billiard marks its pool children daemonic, and multiprocessing refuses children to a daemonic
+    process (so that none outlive it); their authkey is billiard's type, which multiprocessing's
+    pickler refuses to send to a spawned child. Both are swapped for the job's duration. The rollout
+    pool is closed before the job returns, and its processes exit when their parent dies (their task
+    pipe closes), so none outlives this process either."""
+    import multiprocessing.process
+
+    AuthenticationString = multiprocessing.process.AuthenticationString  # type: ignore[attr-defined]
+    config = multiprocessing.current_process()._config  # type: ignore[attr-defined]
+    saved = {k: config[k] for k in ("daemon", "authkey") if k in config}
+    config["daemon"] = False
+    if "authkey" in saved:
+        config["authkey"] = AuthenticationString(bytes(saved["authkey"]))
+    try:
+        yield
+    finally:
+        config.update(saved)
+
+
+def evaluate(rt: Runtime, job: JobInfo, monitor: Monitor, send: Send) -> dict[str, Any]:
+    reg, p, task = rt.registry, job.params, job.task
+    version = p.get("version")
+    if version is None:
+        version = rt.retry(lambda: reg.current_version(task), "reading the task")
+    version = int(version)
+    episodes = int(p.get("episodes") or DEFAULT_EVAL_EPISODES)
+    workers = min(rt.ws.eval_workers, episodes)
+    monitor.write({"phase": "loading", "version": version})
+    task_policy = rt.task_policy(task, version)
+    env = p.get("env") or task_policy.policy.tasks[task].env or task
+    kwargs: dict[str, Any] = {
+        "task": env,
+        "episodes": episodes,
+        "max_steps": p.get("max_steps"),
+        "seed": int(p.get("seed") or 0),
+        "workers": workers,
+        "trace_episode": 0,
+        "progress": monitor.eval_progress,
+    }
+    monitor.write({"phase": "evaluating", "step": 0, "total_steps": episodes, "version": version})
+    if workers > 1:  # each rollout process loads the bundle once (a picklable factory)
+        path = rt.bundle_file(task, version)
+        with children_allowed():
+            res = run_rollouts(policy_factory=functools.partial(load_bundle, str(path)), **kwargs)
+    else:
+        res = run_rollouts(task_policy, **kwargs)
+    summary = res.to_dict()
+    stored = rt.retry(lambda: reg.add_evaluation(job.id, task, version, summary), "storing the evaluation")
+    return {
+        "task": task,
+        "version": version,
+        "env": res.task,
+        "success_rate": res.success_rate,
+        "ci95": list(res.ci95),
+        "successes": res.successes,
+        "n_episodes": res.n_episodes,
+        "mean_steps": res.mean_steps,
+        "wall_s": round(res.wall_time, 2),
+        "episodes": summary["episodes"],
+        "evaluation": stored.get("id"),
+    }
