@@ -186,7 +186,7 @@ def follow_job(client: Client, job_id: str, label: str, poll: float = 0.5) -> di
     columns = (
         TextColumn("[bold]{task.description}[/bold]"),
         TextColumn("{task.fields[status]}", style="dim"),
-        BarColumn(),
+        BarColumn(bar_width=24),
         TextColumn("{task.completed:.0f}/{task.fields[total_text]}"),
         TextColumn("{task.fields[extra]}"),
         _EtaColumn(),
