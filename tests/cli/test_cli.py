@@ -4,12 +4,17 @@ error class (401, 403, 404, 422, unreachable) is one line on stderr and a non-ze
 from __future__ import annotations
 
 import json
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 import sdp
+from sdp.client import Client
 from service.cli import app
 from tests.cli.conftest import TOKEN, Learned, Served, free_port, run_cli
 
@@ -167,3 +172,26 @@ def test_every_option_has_help() -> None:
     for name in ["serve", *CLIENT_COMMANDS]:
         for param in group.commands[name].params:
             assert getattr(param, "help", None) or param.param_type_name == "argument", (name, param.name)
+
+
+def test_ctrl_c_offers_to_cancel_the_job(served: Served, learned: Learned) -> None:
+    """Ctrl-C while following stops following, asks, and (on "y") cancels the job; exit code 130."""
+    argv = [sys.executable, "-c", "from service.cli import main; main()", "learn", "ctrlc"]
+    argv += ["--dataset", str(learned.dataset), "--steps", "100000", "--url", served.url]
+    proc = subprocess.Popen(
+        argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    assert proc.stdout is not None and proc.stdin is not None
+    line = ""
+    while "queued job" not in line:
+        line = proc.stdout.readline()
+        assert line or proc.poll() is None, proc.stderr.read() if proc.stderr else ""
+    job_id = line.split("queued job ", 1)[1].split()[0]
+    time.sleep(1.0)  # following now
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate("y\n", timeout=60)
+    assert proc.returncode == 130, err
+    assert "Cancel the job?" in out and f"cancel requested: job {job_id}" in out
+    with Client(served.url) as client:
+        job = client.job(job_id, wait=True, timeout=120)
+    assert job["status"] == "cancelled"
