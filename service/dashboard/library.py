@@ -1,0 +1,156 @@
+"""Data of the library views: the continual success matrix and the expert pool's growth and use."""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from typing import Any
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from service.dashboard import schemas as m
+from service.dashboard.queries import StageInfo, _check_layer, _current_frequencies, _shape, stages
+from service.models import Evaluation, Expert
+from service.registry.types import TRUNK_STAGES
+
+
+# -- continual success matrix ----------------------------------------------------------------------
+def _pick(evals: list[Any], until: Any) -> tuple[Any | None, bool]:
+    """The evaluation that stands for a version in one row: the latest one made before the next
+    stage (`until`, None for the last row), else the earliest one made later (the version is
+    unchanged by later stages, bit for bit, so a later measurement is of the same policy)."""
+    before = [e for e in evals if until is None or e.created_at < until]
+    if before:
+        return before[-1], False
+    return (evals[0], True) if evals else (None, False)
+
+
+def continual(s: Session) -> m.ContinualView:
+    """Rows: the registry after stage i. Columns: tasks, in the order they were first learned. Cell
+    (i, j): task j's latest version as of stage i and an evaluation of that version."""
+    st = stages(s)
+    evals: dict[tuple[str, int], list[Any]] = defaultdict(list)
+    for r in s.execute(
+        select(
+            Evaluation.id,
+            Evaluation.task,
+            Evaluation.version,
+            Evaluation.success_rate,
+            Evaluation.episodes,
+            Evaluation.ci_low,
+            Evaluation.ci_high,
+            Evaluation.created_at,
+        ).order_by(Evaluation.created_at, Evaluation.id)
+    ):
+        evals[(r.task, r.version)].append(r)
+    columns: list[str] = []
+    for x in st:
+        columns += [t for t in sorted(x.tasks) if t not in columns]
+    version: dict[str, int] = {}
+    rows: list[m.MatrixRow] = []
+    previous: dict[str, m.MatrixCell] = {}
+    for i, x in enumerate(st):
+        version.update(x.tasks)
+        until = st[i + 1].created_at if i + 1 < len(st) else None
+        cells = []
+        for task in columns:
+            v = version.get(task)
+            e, later = _pick(evals.get((task, v), []), until) if v is not None else (None, False)
+            cell = m.MatrixCell(
+                task=task,
+                version=v,
+                evaluation_id=e.id if e else None,
+                success_rate=e.success_rate if e else None,
+                episodes=e.episodes if e else None,
+                ci95=(e.ci_low, e.ci_high) if e else None,
+                evaluated_later=later,
+                fell=False,
+                delta=None,
+            )
+            before = previous.get(task)
+            if e is not None and before is not None and before.success_rate is not None:
+                cell.delta = e.success_rate - before.success_rate
+                cell.fell = cell.delta < 0
+            if e is not None:
+                previous[task] = cell
+            cells.append(cell)
+        rows.append(m.MatrixRow(index=x.index, stage=x.ref(), tasks=sorted(x.tasks), cells=cells))
+    return m.ContinualView(tasks=columns, rows=rows)
+
+
+# -- expert pool -----------------------------------------------------------------------------------
+def _trunk_after(st: list[StageInfo]) -> list[str | None]:
+    """The trunk in use after each stage (the latest base/fft stage's trunk at that point)."""
+    out: list[str | None] = []
+    trunk = None
+    for x in st:
+        if x.raw_kind in TRUNK_STAGES:
+            trunk = x.trunk_sha
+        out.append(trunk or x.trunk_sha)
+    return out
+
+
+def pool(s: Session, layer: int = 0) -> m.PoolView:
+    """Growth of the pool per stage and, for the experts on the live trunk in one layer, which tasks
+    may select them (candidates), which do (frequency > 0), and which are rarely selected:
+    an expert is flagged when its share of all selections (its frequency averaged over the tasks,
+    each task's frequencies summing to 1) is under half the uniform share, 1 / (2 C)."""
+    st = stages(s)
+    n_layers, _ = _shape(st, s)
+    _check_layer(layer, n_layers)
+    index = {x.job_id: x.index for x in st}
+    rows = s.execute(
+        select(Expert.expert_id, Expert.job_id, Expert.trunk_sha)
+        .where(Expert.layer == layer)
+        .order_by(Expert.expert_id)
+    ).all()
+    trunks = _trunk_after(st)
+    growth = []
+    for x, trunk in zip(st, trunks):
+        split = [0] * len(st)
+        for r in rows:
+            k = index.get(r.job_id, 0)
+            if r.trunk_sha == trunk and 0 < k <= x.index:
+                split[k - 1] += 1
+        growth.append(
+            m.PoolStage(
+                index=x.index,
+                stage=x.ref(),
+                tasks=sorted(x.tasks),
+                new_experts=len(x.experts),
+                pool=split,
+            )
+        )
+    live = trunks[-1] if trunks else None
+    experts = [r for r in rows if live is None or r.trunk_sha == live]
+    freq: dict[str, dict[int, float]] = defaultdict(dict)
+    for r in _current_frequencies(s, layer):
+        freq[r.task][r.expert_id] = r.frequency
+    live_ids = {r.expert_id for r in experts}
+    task_names = sorted(t for t, f in freq.items() if live_ids & set(f))
+    C = max(len(experts), 1)
+    threshold = 1.0 / (2 * C)
+    out = []
+    for r in experts:
+        cand = [t for t in task_names if r.expert_id in freq[t]]
+        sel = [t for t in cand if freq[t][r.expert_id] > 0]
+        share = sum(freq[t].get(r.expert_id, 0.0) for t in task_names) / max(len(task_names), 1)
+        out.append(
+            m.PoolExpert(
+                id=r.expert_id,
+                stage_index=index.get(r.job_id, 0),
+                candidate_of=cand,
+                selected_by=sel,
+                share=share,
+                rare=share < threshold,
+            )
+        )
+    return m.PoolView(
+        layer=layer,
+        n_layers=n_layers,
+        stages=growth,
+        experts=out,
+        tasks=task_names,
+        rare_threshold=threshold,
+        frequency={t: freq[t] for t in task_names},
+    )

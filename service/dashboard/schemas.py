@@ -1,0 +1,202 @@
+"""Response models of the dashboard's data endpoints (`GET /dashboard/api/...`).
+
+Every view of the dashboard is rendered from exactly one of these, so what the page shows is also
+available as JSON (and documented in OpenAPI). Frequencies are shares of a task's top-K picks in
+one layer (they sum to 1 over the task's candidates); success rates are in [0, 1].
+"""
+
+from __future__ import annotations
+
+from datetime import datetime
+
+from pydantic import BaseModel, Field
+
+
+class StageRef(BaseModel):
+    """The stage (and job) that made something."""
+
+    kind: str = Field(description="base | continual | transfer | multitask | fft")
+    job_id: str
+    created_at: datetime
+
+
+class EvalSummary(BaseModel):
+    id: int
+    version: int
+    success_rate: float
+    episodes: int
+    ci95: tuple[float, float]
+    created_at: datetime
+    has_trace: bool
+
+
+class Params(BaseModel):
+    total: int = 0
+    active: int = 0
+    trainable: int = 0
+
+
+class TaskRow(BaseModel):
+    name: str
+    env: str | None
+    version: int | None = Field(description="the aliased (served) version")
+    n_versions: int
+    made_by: StageRef | None
+    params: Params
+    evaluations: list[EvalSummary] = Field(description="evaluations of the current version, newest first")
+    n_candidates: list[int] = Field(description="per layer: experts the current router may select")
+
+
+class Overview(BaseModel):
+    n_tasks: int
+    n_layers: int
+    top_k: int
+    experts_per_layer: list[int]
+    n_stages: int
+    n_evaluations: int
+    jobs: dict[str, int] = Field(description="jobs per status")
+    start_commands: list[str] = Field(description="how to teach the first task (shown when empty)")
+
+
+class TasksView(BaseModel):
+    tasks: list[TaskRow]
+
+
+class UsageCell(BaseModel):
+    expert: int
+    frequency: float
+
+
+class UsageRow(BaseModel):
+    task: str
+    version: int
+    cells: list[UsageCell] = Field(description="one per candidate expert, by expert id")
+
+
+class ExpertMeta(BaseModel):
+    id: int
+    stage: str
+    job_id: str
+    stage_index: int = Field(description="1-based position of the stage that made it (0: unknown)")
+
+
+class UsageView(BaseModel):
+    layer: int
+    n_layers: int
+    top_k: int
+    experts: list[ExpertMeta] = Field(description="every expert of the layer, by id")
+    rows: list[UsageRow] = Field(description="one per task (current version), by task name")
+    stage_labels: list[str] = Field(description="label of stage i + 1, e.g. '1 · base (lift)'")
+
+
+class TraceSeries(BaseModel):
+    expert: int
+    scores: list[float] = Field(description="router score (softmax probability) at each policy call")
+    mean: float
+    peak: float
+
+
+class TraceEvalRef(BaseModel):
+    id: int
+    task: str
+    version: int
+    created_at: datetime
+    success_rate: float
+    episodes: int
+
+
+class SkillsView(BaseModel):
+    available: list[TraceEvalRef] = Field(description="evaluations that hold a routing trace")
+    evaluation: TraceEvalRef | None
+    layer: int
+    n_layers: int
+    top_k: int
+    steps: list[int] = Field(description="env step of each policy call")
+    series: list[TraceSeries]
+    episode_success: bool | None
+    episode_steps: int | None
+    expert_stage: dict[int, int] = Field(
+        default_factory=dict, description="expert id -> 1-based index of the stage that made it"
+    )
+    stage_labels: list[str] = Field(description="label of stage i + 1")
+
+
+class MatrixCell(BaseModel):
+    task: str
+    version: int | None = Field(
+        description="the task's latest version as of this stage (None: not learned yet)"
+    )
+    evaluation_id: int | None
+    success_rate: float | None
+    episodes: int | None
+    ci95: tuple[float, float] | None
+    evaluated_later: bool = Field(description="measured after the next stage (the same, unchanged version)")
+    fell: bool = Field(description="lower than the row above")
+    delta: float | None = Field(description="change from the row above, in rate units")
+
+
+class MatrixRow(BaseModel):
+    index: int
+    stage: StageRef
+    tasks: list[str] = Field(description="tasks this stage taught")
+    cells: list[MatrixCell]
+
+
+class ContinualView(BaseModel):
+    tasks: list[str] = Field(description="columns, in the order they were first learned")
+    rows: list[MatrixRow]
+
+
+class PoolStage(BaseModel):
+    index: int
+    stage: StageRef
+    tasks: list[str]
+    new_experts: int = Field(description="experts per layer this stage added")
+    pool: list[int] = Field(description="experts in use after this stage, split by the stage that made them")
+
+
+class PoolExpert(BaseModel):
+    id: int
+    stage_index: int
+    candidate_of: list[str]
+    selected_by: list[str] = Field(description="tasks whose router picks it (frequency > 0)")
+    share: float = Field(description="mean frequency over the tasks: its share of all selections")
+    rare: bool
+
+
+class PoolView(BaseModel):
+    layer: int
+    n_layers: int
+    stages: list[PoolStage]
+    experts: list[PoolExpert]
+    tasks: list[str]
+    rare_threshold: float = Field(description="1 / (2 C), C the experts in the layer")
+    frequency: dict[str, dict[int, float]] = Field(description="task -> expert id -> frequency")
+
+
+class LossPoint(BaseModel):
+    step: int
+    loss: float
+
+
+class JobRow(BaseModel):
+    id: str
+    kind: str
+    task: str
+    status: str
+    step: int | None
+    total_steps: int | None
+    loss: float | None
+    eta_s: float | None
+    fraction: float | None = Field(description="step / total_steps, for the progress bar")
+    history: list[LossPoint] = Field(description="the loss curve, thinned to at most 300 points")
+    error: str | None
+    created_at: datetime
+    started_at: datetime | None
+    finished_at: datetime | None
+    updated_at: datetime
+
+
+class JobsView(BaseModel):
+    active: int
+    jobs: list[JobRow] = Field(description="queued and running jobs, then the most recent others")

@@ -1,0 +1,133 @@
+// sdp-service dashboard: swaps server-rendered fragments when a selector changes, and polls the
+// jobs endpoint every second to move progress bars without a reload. No libraries.
+(function () {
+  "use strict";
+  var POLL_MS = 1000;
+  var CURVE_REFRESH_MS = 5000; // loss curves are re-rendered at most this often while jobs run
+
+  function section(view) { return document.querySelector('section[data-view="' + view + '"]'); }
+
+  function errorText(what, status, body) {
+    var detail = "";
+    try {
+      var j = JSON.parse(body);
+      detail = j.detail;
+      if (typeof detail !== "string") detail = JSON.stringify(detail);
+      if (j.field) detail += " (field: " + j.field + ")";
+    } catch (e) {
+      detail = body ? body.slice(0, 300) : "";
+    }
+    return "Could not load " + what + ": HTTP " + status + (detail ? " — " + detail : "");
+  }
+
+  function showError(el, message) {
+    el.innerHTML = "";
+    var box = document.createElement("div");
+    box.className = "error";
+    box.setAttribute("role", "alert");
+    box.textContent = message;
+    el.appendChild(box);
+  }
+
+  function params(view) {
+    var out = new URLSearchParams();
+    section(view).querySelectorAll("select[data-param]").forEach(function (s) { out.set(s.dataset.param, s.value); });
+    return out.toString();
+  }
+
+  function load(view) {
+    var sec = section(view);
+    if (!sec) return Promise.resolve();
+    var body = sec.querySelector(".body");
+    var title = sec.querySelector("h2").textContent.toLowerCase();
+    body.classList.add("loading");
+    var q = params(view);
+    return fetch("/dashboard/views/" + view + (q ? "?" + q : ""), { headers: { Accept: "text/html" } })
+      .then(function (r) {
+        return r.text().then(function (t) {
+          if (!r.ok) throw new Error(errorText(title, r.status, t));
+          body.innerHTML = t;
+          sec.dataset.loadedAt = String(Date.now());
+        });
+      })
+      .catch(function (e) {
+        showError(body, e.message.indexOf("Could not") === 0 ? e.message : "Could not load " + title + ": " + e.message);
+      })
+      .finally(function () { body.classList.remove("loading"); });
+  }
+
+  function refreshAll() {
+    ["tasks", "usage", "skills", "continual", "pool"].forEach(load);
+    fetch("/dashboard/views/overview").then(function (r) { return r.ok ? r.text() : null; }).then(function (t) {
+      if (t !== null) document.getElementById("overview").innerHTML = t;
+    }).catch(function () {});
+  }
+
+  document.addEventListener("change", function (ev) {
+    var s = ev.target;
+    if (s && s.matches && s.matches("select[data-view]")) load(s.dataset.view);
+  });
+
+  // -- live jobs ---------------------------------------------------------------------------------
+  var lastCurves = 0;
+  var statuses = {};
+
+  function updateCard(card, job) {
+    var pct = 100 * (job.fraction || 0);
+    var bar = card.querySelector(".progress");
+    bar.setAttribute("aria-valuenow", pct.toFixed(1));
+    bar.querySelector(".fill").style.width = pct.toFixed(1) + "%";
+    bar.querySelector(".pct").textContent = Math.round(pct) + "%";
+    if (job.step !== null && job.total_steps) {
+      card.querySelector(".steps").textContent = "step " + job.step + " / " + job.total_steps;
+    }
+    if (job.loss !== null) card.querySelector(".loss").textContent = String(parseFloat(Number(job.loss).toPrecision(4)));
+    var eta = card.querySelector(".eta");
+    if (job.eta_s !== null && eta) {
+      var s = Math.max(0, Math.round(job.eta_s));
+      eta.textContent = Math.floor(s / 60) + "m " + String(s % 60).padStart(2, "0") + "s";
+    }
+  }
+
+  function poll() {
+    var banner = document.getElementById("poll-error");
+    fetch("/dashboard/api/jobs")
+      .then(function (r) {
+        return r.text().then(function (t) {
+          if (!r.ok) throw new Error(errorText("jobs", r.status, t));
+          return JSON.parse(t);
+        });
+      })
+      .then(function (data) {
+        banner.hidden = true;
+        var sec = section("jobs");
+        var structural = false, grew = false, finished = false;
+        var cards = sec.querySelectorAll(".job[data-job]");
+        if (cards.length !== data.jobs.length) structural = true;
+        data.jobs.forEach(function (job) {
+          var card = sec.querySelector('.job[data-job="' + job.id + '"]');
+          if (!card || card.dataset.status !== job.status) structural = true;
+          if (statuses[job.id] && statuses[job.id] !== job.status && job.status === "succeeded") finished = true;
+          statuses[job.id] = job.status;
+          if (card) {
+            updateCard(card, job);
+            if (Number(card.dataset.history) !== job.history.length) grew = true;
+          }
+        });
+        if (structural || (grew && Date.now() - lastCurves > CURVE_REFRESH_MS)) {
+          lastCurves = Date.now();
+          load("jobs");
+        }
+        if (finished) refreshAll();
+      })
+      .catch(function (e) {
+        banner.hidden = false;
+        banner.textContent = (e.message.indexOf("Could not") === 0 ? e.message : "Lost contact with the server: " + e.message) +
+          ". Retrying every second.";
+      })
+      .finally(function () { window.setTimeout(poll, POLL_MS); });
+  }
+
+  window.sdpDashboard = { load: load, refreshAll: refreshAll };
+  window.setTimeout(poll, POLL_MS);
+})();
