@@ -15,6 +15,7 @@ from fastapi import FastAPI, Request
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from sqlalchemy.exc import DataError as DBDataError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from sdp.artifacts import IntegrityError as ArtifactIntegrityError
@@ -101,7 +102,14 @@ def install_error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        if exc.status_code == 400:  # FastAPI could not parse the body: a bad body is a 422 here
+            return error_response(422, f"body: {exc.detail} (expected JSON matching the schema)", "body")
         return error_response(exc.status_code, str(exc.detail), None, getattr(exc, "headers", None))
+
+    @app.exception_handler(DBDataError)
+    async def _db_data(request: Request, exc: DBDataError) -> JSONResponse:
+        # e.g. a NUL character, which PostgreSQL text cannot hold: bad input, never a 500
+        return error_response(422, f"a value cannot be stored: {exc.orig}", None)
 
     @app.exception_handler(Exception)
     async def _internal(request: Request, exc: Exception) -> JSONResponse:

@@ -54,7 +54,8 @@ def prepare_obs(spec: TaskSpec, n_obs_steps: int, obs: dict[str, Any]) -> dict[s
             wanted = ", ".join(f"{k} ({d})" for k, d in spec.obs_dims.items())
             raise ObsError(f"observation key {key!r} is missing: task {spec.name!r} uses {wanted}", where)
         try:
-            arr = np.asarray(canon[key], dtype=np.float32)
+            with np.errstate(over="ignore"):  # too large for float32 -> inf, refused below
+                arr = np.asarray(canon[key], dtype=np.float32)
         except (TypeError, ValueError, OverflowError):
             arr = None
         if arr is None or arr.ndim not in (1, 2) or arr.shape[-1] != dim:

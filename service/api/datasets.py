@@ -182,7 +182,7 @@ def list_datasets(registry: RegistryDep) -> list[DatasetOut]:
     return [dataset_out(d) for d in registry.list_datasets()]
 
 
-@router.get("/datasets/{id}", summary="One dataset", response_model=DatasetOut, responses=responses(404))
+@router.get("/datasets/{id}", summary="One dataset", response_model=DatasetOut, responses=responses(404, 422))
 def get_dataset(id: str, registry: RegistryDep) -> DatasetOut:
     """A dataset's summary by id (sha256)."""
     return dataset_out(registry.get_dataset(id))

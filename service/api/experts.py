@@ -13,7 +13,7 @@ from service.schemas import ExpertDetail, ExpertOut
 router = APIRouter(prefix="/experts", tags=["experts"])
 
 
-@router.get("", summary="List experts", response_model=list[ExpertOut])
+@router.get("", summary="List experts", response_model=list[ExpertOut], responses=responses(422))
 def list_experts(
     registry: RegistryDep,
     layer: Annotated[
@@ -24,7 +24,7 @@ def list_experts(
     return registry.list_experts(layer)
 
 
-@router.get("/{id}", summary="One expert", response_model=ExpertDetail, responses=responses(404))
+@router.get("/{id}", summary="One expert", response_model=ExpertDetail, responses=responses(404, 422))
 def get_expert(
     id: Annotated[int, Path(ge=0, le=2**31 - 1, description="Expert id.", examples=[0])],
     registry: RegistryDep,

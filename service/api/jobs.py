@@ -37,7 +37,7 @@ def job_out(j: JobInfo) -> JobOut:
     )
 
 
-@router.get("", summary="List jobs", response_model=list[JobOut])
+@router.get("", summary="List jobs", response_model=list[JobOut], responses=responses(422))
 def list_jobs(
     registry: RegistryDep,
     status: Annotated[
@@ -56,7 +56,7 @@ def list_jobs(
     return [job_out(j) for j in registry.list_jobs(status, task, kind, limit)]
 
 
-@router.get("/{id}", summary="One job", response_model=JobOut, responses=responses(404))
+@router.get("/{id}", summary="One job", response_model=JobOut, responses=responses(404, 422))
 def get_job(id: JobId, registry: RegistryDep) -> JobOut:
     """Status, progress (step, total_steps, loss, samples_per_s, eta_s), loss history, result, error."""
     return job_out(registry.get_job(id))
@@ -67,7 +67,7 @@ def get_job(id: JobId, registry: RegistryDep) -> JobOut:
     summary="Cancel a job",
     response_model=JobOut,
     dependencies=[Authorized],
-    responses=responses(*AUTH, 404, 409),
+    responses=responses(*AUTH, 404, 409, 422),
 )
 def cancel_job(id: JobId, registry: RegistryDep) -> JobOut:
     """A queued job is cancelled at once; a running one gets `cancel_requested` and stops at its

@@ -58,7 +58,7 @@ def list_tasks(registry: RegistryDep) -> list[dict[str, Any]]:
     return registry.list_tasks()
 
 
-@router.get("/{name}", summary="One task", response_model=TaskDetail, responses=responses(404))
+@router.get("/{name}", summary="One task", response_model=TaskDetail, responses=responses(404, 422))
 def get_task(name: TaskName, registry: RegistryDep) -> dict[str, Any]:
     """Observation keys and dims, history and action lengths, versions, parameter counts, evaluations."""
     return registry.task_detail(name)
@@ -157,7 +157,7 @@ def evaluate(
 
 
 @router.get(
-    "/{name}/usage", summary="Expert usage per layer", response_model=UsageOut, responses=responses(404)
+    "/{name}/usage", summary="Expert usage per layer", response_model=UsageOut, responses=responses(404, 422)
 )
 def usage(name: TaskName, registry: RegistryDep, version: VersionQuery = None) -> dict[str, Any]:
     """How often each candidate expert is chosen (top-K frequency) and p(E | task), per layer."""
@@ -170,7 +170,7 @@ def usage(name: TaskName, registry: RegistryDep, version: VersionQuery = None) -
     response_class=Response,
     responses={
         200: {"content": {"application/zip": {}}, "description": "An sdp bundle (zip)."},
-        **responses(404, 500),
+        **responses(404, 422, 500),
     },
 )
 def export(name: TaskName, registry: RegistryDep, version: VersionQuery = None) -> Response:

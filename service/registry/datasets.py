@@ -14,7 +14,7 @@ from sdp.data.robomimic import read_demos
 from sdp.data.types import DemoSet
 from service.models import Dataset
 from service.registry.base import RegistryBase
-from service.registry.types import DatasetInfo, NotFound
+from service.registry.types import DatasetInfo, NotFound, storable
 
 
 def dataset_info(d: Dataset) -> DatasetInfo:
@@ -60,6 +60,8 @@ class DatasetsMixin(RegistryBase):
         return self._insert(sha, Path(path).read_bytes(), demos, filename)
 
     def _known(self, sha: str) -> DatasetInfo | None:
+        if not storable(sha):
+            return None
         with self._read() as s:
             d = s.get(Dataset, sha)
             return dataset_info(d) if d is not None else None
@@ -96,6 +98,8 @@ class DatasetsMixin(RegistryBase):
 
     def dataset_bytes(self, sha256: str) -> bytes:
         """The uploaded file, byte for byte (its sha256 is re-checked)."""
+        if not storable(sha256):
+            raise NotFound(f"unknown dataset {sha256!r}", field="dataset")
         with self._read() as s:
             data = s.scalar(select(Dataset.data).where(Dataset.sha256 == sha256))
         if data is None:

@@ -23,6 +23,7 @@ from service.registry.types import (
     InvalidInput,
     JobInfo,
     NotFound,
+    storable,
 )
 
 HISTORY_MAX = 5000  # loss-history points kept per job; older points are thinned out beyond this
@@ -56,6 +57,8 @@ def lock_key_for(kind: str, task: str, params: dict[str, Any]) -> str | None:
 
 
 def _get(session: Session, job_id: str, lock: bool = False) -> Job:
+    if not storable(job_id):
+        raise NotFound(f"unknown job {job_id!r}", field="job_id")
     q = select(Job).where(Job.id == job_id)
     job = session.scalar(q.with_for_update() if lock else q)
     if job is None:
@@ -99,6 +102,8 @@ class JobsMixin(RegistryBase):
         self, status: str | None = None, task: str | None = None, kind: str | None = None, limit: int = 100
     ) -> list[JobInfo]:
         """Newest first."""
+        if task is not None and not storable(task):
+            return []
         q = select(Job)
         if status is not None:
             q = q.where(Job.status == status)

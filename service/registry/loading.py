@@ -13,7 +13,7 @@ from sqlalchemy.orm import Session
 from sdp.artifacts import Artifact, TaskArtifacts
 from sdp.config import ModelConfig, TaskSpec
 from service.models import Alias, Blob, Expert, RouterCandidate, RouterVersion, Stage, Task
-from service.registry.types import TRUNK_STAGES, NotFound
+from service.registry.types import TRUNK_STAGES, NotFound, storable
 
 GOLDEN_KIND = "golden"
 
@@ -41,7 +41,7 @@ def artifact(row: Any, kind: str | None = None, meta: dict[str, Any] | None = No
 
 
 def resolve_version(session: Session, task: str, version: int | None) -> RouterVersion:
-    if session.get(Task, task) is None:
+    if not storable(task) or session.get(Task, task) is None:
         raise NotFound(f"unknown task {task!r}", field="task")
     if version is None:
         alias = session.get(Alias, task)

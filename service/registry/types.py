@@ -49,6 +49,11 @@ class NotFound(RegistryError):
     status = 404
 
 
+def storable(key: str) -> bool:
+    """Whether a lookup key can exist at all (PostgreSQL text cannot hold NUL: such a key is unknown)."""
+    return "\x00" not in key
+
+
 class Conflict(RegistryError):
     """The request clashes with the registry's state (e.g. a transfer with no experts yet)."""
 

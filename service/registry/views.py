@@ -8,11 +8,12 @@ from typing import Any
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from sdp.artifacts import sha256
 from sdp.bundle import write_bundle
 from service.models import Alias, Blob, Evaluation, Expert, RouterCandidate, RouterVersion, Task
 from service.registry import loading
 from service.registry.base import RegistryBase
-from service.registry.types import InvalidInput, NotFound
+from service.registry.types import ArtifactIntegrityError, InvalidInput, NotFound, storable
 
 
 def evaluation_view(e: Evaluation, full: bool = False) -> dict[str, Any]:
@@ -54,6 +55,8 @@ def _trunk_config(session: Session, trunk_sha: str) -> dict[str, Any]:
 class ViewsMixin(RegistryBase):
     def current_version(self, task: str) -> int:
         """The aliased version of a task (NotFound for an unknown task)."""
+        if not storable(task):
+            raise NotFound(f"unknown task {task!r}", field="task")
         with self.session_factory() as s:
             v = s.scalar(select(Alias.version).where(Alias.task == task))
         if v is None:
@@ -120,7 +123,7 @@ class ViewsMixin(RegistryBase):
     def set_alias(self, task: str, version: int) -> dict[str, Any]:
         """Point a task at one of its versions (rollback or pin). Returns {task, version, previous}."""
         with self._write() as s:
-            if s.get(Task, task) is None:
+            if not storable(task) or s.get(Task, task) is None:
                 raise NotFound(f"unknown task {task!r}", field="name")
             if s.get(RouterVersion, (task, version)) is None:
                 have = s.scalars(select(RouterVersion.version).where(RouterVersion.task == task)).all()
@@ -152,6 +155,12 @@ class ViewsMixin(RegistryBase):
         with self._read() as s:
             rv, cfg, trunk, experts, ta, _ = loading.load_task(s, task, version)
             v = rv.version
+        for art in [trunk, *experts, *ta.all()]:  # never ship bytes that fail their hash
+            got = sha256(art.data)
+            if got != art.sha256:
+                raise ArtifactIntegrityError(
+                    f"{art.label}: sha256 mismatch (stored {art.sha256[:12]}, bytes hash to {got[:12]})"
+                )
         buf = io.BytesIO()
         extra = {"version": v, "stage": rv.stage, "job_id": rv.job_id, "dataset": rv.dataset_sha}
         write_bundle(buf, cfg, trunk, experts, ta, extra=extra)
@@ -178,7 +187,7 @@ class ViewsMixin(RegistryBase):
             if not rows:
                 raise NotFound(f"unknown expert {expert_id}", field="id")
             first: Expert = rows[0][0]
-            aliases = dict(s.execute(select(Alias.task, Alias.version)).tuples().all())
+            aliases = {t: v for t, v in s.execute(select(Alias.task, Alias.version))}
             cand = s.execute(
                 select(RouterCandidate)
                 .where(RouterCandidate.expert_id == expert_id)

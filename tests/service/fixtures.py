@@ -29,6 +29,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+from fastapi import FastAPI
+from fastapi.testclient import TestClient
 from sqlalchemy import create_engine, text
 from sqlalchemy.engine import make_url
 
@@ -41,6 +43,7 @@ from sdp.normalizer import Normalizer
 from sdp.stages import Stage, add_task
 from sdp.train import train
 from sdp.usage import compute_usage
+from service.app import create_app
 from service.db import upgrade
 from service.models import Base
 from service.registry import Registry, StageRecord
@@ -51,6 +54,9 @@ BACKENDS = ("sqlite", "postgresql")
 
 __all__ = [
     "BACKENDS",
+    "app",
+    "client",
+    "populated",
     "FAST_TRAIN",
     "StageBuilt",
     "build_stage",
@@ -226,3 +232,24 @@ def stage_outputs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, StageBu
     finally:
         reg.dispose()
     return {"a": a, "b": b}
+
+
+@pytest.fixture
+def populated(registry: Registry, stage_outputs: dict[str, StageBuilt]) -> Registry:
+    """The test registry with task a (base, experts 0-3) and b (continual, experts 4-5) registered."""
+    register_built(registry, "job-a", stage_outputs["a"])
+    register_built(registry, "job-b", stage_outputs["b"])
+    return registry
+
+
+# -- the app -----------------------------------------------------------------------------------------
+@pytest.fixture
+def app(settings: Settings) -> FastAPI:
+    return create_app(settings)
+
+
+@pytest.fixture
+def client(app: FastAPI) -> Iterator[TestClient]:
+    """A TestClient with the app's lifespan running (engine, registry, batchers, queue client)."""
+    with TestClient(app) as c:
+        yield c

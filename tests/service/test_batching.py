@@ -1,0 +1,96 @@
+"""Micro-batching: concurrent /act requests are computed together and each gets exactly the answer
+it gets alone."""
+
+from __future__ import annotations
+
+import re
+import threading
+from typing import Any
+
+import torch
+from fastapi.testclient import TestClient
+
+from service.app import create_app
+from service.registry import Registry
+from service.serving import Batcher
+from service.settings import Settings
+
+N_THREADS = 32
+
+
+def request_obs(dims: dict[str, int], i: int) -> dict[str, Any]:
+    return {
+        k: [[(i * 7 + j) % 11 / 10 - 0.5 for j in range(d)], [(i * 3 + j) % 13 / 12 - 0.5 for j in range(d)]]
+        for k, d in dims.items()
+    }
+
+
+def batch_sizes(metrics: str, task: str) -> tuple[float, float]:
+    """(batches of size 1, all batches) from the Prometheus text."""
+    ones = re.search(rf'sdp_batch_size_bucket{{le="1.0",task="{task}"}} (\S+)', metrics)
+    count = re.search(rf'sdp_batch_size_count{{task="{task}"}} (\S+)', metrics)
+    assert ones and count, metrics
+    return float(ones.group(1)), float(count.group(1))
+
+
+def test_32_concurrent_requests_batch_and_match_their_unbatched_answers(
+    populated: Registry, settings: Settings
+) -> None:
+    app = create_app(settings.model_copy(update={"batch_max_size": 32, "batch_max_wait_ms": 0.0}))
+    with TestClient(app) as client:
+        dims = client.get("/tasks/a").json()["obs_keys"]
+        bodies = [{"obs": request_obs(dims, i), "seed": 1000 + i} for i in range(N_THREADS)]
+        alone = [client.post("/policy/a/act", json=b).json() for b in bodies]  # one at a time: batch 1
+        ones0, count0 = batch_sizes(client.get("/metrics").text, "a")
+        assert ones0 == count0 == N_THREADS
+
+        results: list[Any] = [None] * N_THREADS
+        batched = False
+        for _ in range(5):  # continuous batching: the first request runs alone, the rest pile up
+            barrier = threading.Barrier(N_THREADS)
+
+            def call(i: int, barrier: threading.Barrier = barrier) -> None:
+                barrier.wait()
+                results[i] = client.post("/policy/a/act", json=bodies[i]).json()
+
+            threads = [threading.Thread(target=call, args=(i,)) for i in range(N_THREADS)]
+            for t in threads:
+                t.start()
+            for t in threads:
+                t.join()
+            assert results == alone
+            ones, count = batch_sizes(client.get("/metrics").text, "a")
+            batched = count - count0 < N_THREADS  # fewer batches than requests
+            if batched:
+                assert ones - ones0 < count - count0  # some batch held more than one request
+                break
+            count0, ones0 = count, ones
+        assert batched, "the batcher never put two requests in one batch"
+        served = app.state.server.get("a", 1)
+        assert served.batcher.largest_batch > 1
+
+
+def test_the_batcher_waits_for_a_batch_when_asked_and_survives_close(populated: Registry) -> None:
+    policy, _ = populated.task_policy("a")
+    cfg = policy.cfg
+    sizes: list[int] = []
+    batcher = Batcher(policy, "a", max_batch=8, max_wait_s=0.5, observe=lambda n, s: sizes.append(n))
+    gen = torch.Generator().manual_seed(0)
+    reqs = [
+        (
+            {
+                k: torch.randn(1, cfg.n_obs_steps, d, generator=gen)
+                for k, d in policy.tasks["a"].obs_dims.items()
+            },
+            torch.randn(1, cfg.horizon, cfg.action_dim, generator=gen),
+        )
+        for _ in range(8)
+    ]
+    futures = [batcher.submit(o, n) for o, n in reqs]
+    got = [f.result(timeout=30) for f in futures]
+    assert sizes == [8]
+    for (o, n), g in zip(reqs, got):
+        assert torch.equal(policy.predict_action(o, "a", noise=n)[0], g)
+    batcher.close()
+    late = batcher.submit(*reqs[0]).result(timeout=30)  # an evicted policy still answers late requests
+    assert torch.equal(late, got[0])
