@@ -6,6 +6,7 @@ from collections.abc import Iterator
 
 import pytest
 
+from tests.service.fixtures import *  # noqa: F403  (db_url, registry, settings, ...)
 from tests.workers.harness import Stack, make_stack
 
 MODES = ("embedded", "distributed")

@@ -1,0 +1,187 @@
+"""The worker machinery without worker processes: Celery settings, database retries, which delivery
+runs a job, lost-job recovery, progress throttling, and the job bodies called in-process. Each
+registry test runs on SQLite and on PostgreSQL (tests/service/fixtures.py)."""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+import pytest
+from sqlalchemy.exc import IntegrityError, OperationalError
+
+from service.registry import Registry
+from service.settings import Settings
+from tests.workers.harness import FAST_TRAIN, TINY_MODEL, dataset_bytes
+from workers.celery_app import celery_config
+from workers.jobs import execute, train_config
+from workers.runtime import (
+    DatabaseUnavailable,
+    Monitor,
+    Runtime,
+    claim,
+    db_retry,
+    reap_lost_jobs,
+    worker_id,
+)
+from workers.settings import WorkerSettings
+
+
+def test_celery_config_for_long_jobs(tmp_path: Path) -> None:
+    ws = WorkerSettings(job_time_limit_s=7200)
+    embedded = celery_config(Settings(data_dir=tmp_path), ws)
+    assert embedded["broker_url"] == "filesystem://"
+    assert embedded["task_acks_late"] and embedded["task_reject_on_worker_lost"]
+    assert embedded["worker_prefetch_multiplier"] == 1
+    assert embedded["task_soft_time_limit"] == 7200 < embedded["task_time_limit"]
+    assert embedded["accept_content"] == ["json"] and embedded["task_serializer"] == "json"
+    assert "visibility_timeout" not in embedded["broker_transport_options"]  # a folder never redelivers
+
+    redis = celery_config(Settings(data_dir=tmp_path, broker_url="redis://127.0.0.1:6379/15"), ws)
+    assert redis["broker_transport_options"]["visibility_timeout"] > redis["task_time_limit"]
+
+
+def test_worker_settings_check_model_and_train_configs() -> None:
+    assert WorkerSettings(model_config_overrides=TINY_MODEL).model_config_overrides["n_emb"] == 64
+    with pytest.raises(ValueError, match="unknown ModelConfig field"):
+        WorkerSettings(model_config_overrides={"n_embd": 64})
+    with pytest.raises(ValueError, match="divisible"):
+        WorkerSettings(model_config_overrides={"n_emb": 65})
+
+
+def test_train_config_defaults_and_job_steps() -> None:
+    rt = Runtime.__new__(Runtime)  # only .ws is read
+    rt.ws = WorkerSettings()
+    cfg = train_config(rt, None)
+    assert cfg.steps == 3000 and cfg.batch_size == 256  # TrainConfig() defaults for a real stage
+    rt.ws = WorkerSettings(train_config_overrides={"batch_size": 16, "epochs": 3})
+    cfg = train_config(rt, 25)
+    assert (cfg.steps, cfg.epochs, cfg.batch_size) == (25, None, 16)
+
+
+def test_db_retry_waits_out_a_transient_failure() -> None:
+    calls: list[int] = []
+    slept: list[float] = []
+    gone = OperationalError("SELECT 1", {}, Exception("server closed the connection unexpectedly"))
+
+    def flaky() -> str:
+        calls.append(1)
+        if len(calls) < 3:
+            raise gone
+        return "ok"
+
+    def down() -> str:
+        raise gone
+
+    def duplicate() -> str:
+        raise IntegrityError("INSERT", {}, Exception("duplicate key"))
+
+    assert db_retry(flaky, "testing", 60, sleep=slept.append) == "ok"
+    assert slept == [0.5, 1.0]
+    with pytest.raises(DatabaseUnavailable, match="unreachable .*server closed the connection"):
+        db_retry(down, "testing", 5, sleep=lambda s: None)
+    with pytest.raises(IntegrityError):  # not a connection problem: no retry
+        db_retry(duplicate, "testing", 60)
+
+
+def test_claim_runs_a_job_once_per_live_worker(registry: Registry) -> None:
+    ws = WorkerSettings(stale_after_s=30)
+    job_id = registry.create_job("learn", "a", {"mode": "base"})
+    assert claim(registry.get_job(job_id), ws) is None  # queued: run it
+    registry.mark_running(job_id)
+    registry.update_progress(job_id, {"worker": "elsewhere:1", "heartbeat_at": time.time()})
+    assert "running on elsewhere:1" in (claim(registry.get_job(job_id), ws) or "")
+    # a dead process on this host (a killed pool child): take over at once
+    registry.update_progress(job_id, {"worker": worker_id(2**22 + 12345), "heartbeat_at": time.time()})
+    assert claim(registry.get_job(job_id), ws) is None
+    # a live process on this host (another pool child) keeps it
+    registry.update_progress(job_id, {"worker": worker_id(os.getppid()), "heartbeat_at": time.time()})
+    assert claim(registry.get_job(job_id), ws) is not None
+    # silent for longer than stale_after: lost, wherever it was
+    registry.update_progress(job_id, {"worker": "elsewhere:1", "heartbeat_at": time.time() - 60})
+    assert claim(registry.get_job(job_id), ws) is None
+    registry.finish_job(job_id, "succeeded")
+    assert "already succeeded" in (claim(registry.get_job(job_id), ws) or "")
+
+
+def test_reaper_requeues_lost_jobs_then_gives_up(registry: Registry) -> None:
+    ws = WorkerSettings(stale_after_s=30, max_attempts=2)
+    sent: list[str] = []
+    live = registry.create_job("learn", "a", {"mode": "base"})
+    lost = registry.create_job("learn", "b", {"mode": "continual"})
+    for j in (live, lost):
+        registry.mark_running(j)
+    now = time.time()
+    registry.update_progress(live, {"worker": "elsewhere:1", "heartbeat_at": now})
+    registry.update_progress(lost, {"worker": "elsewhere:2", "heartbeat_at": now - 100})
+
+    def send(job):  # noqa: ANN001, ANN202
+        sent.append(job.id)
+        return job.id
+
+    assert reap_lost_jobs(registry, ws, send, now) == [(lost, "requeued")]
+    assert sent == [lost] and registry.get_job(lost).progress["requeues"] == 1
+    assert reap_lost_jobs(registry, ws, send, now + 10) == []  # just requeued: give it time
+    registry.mark_running(lost)  # the second attempt starts, and its worker is lost too
+    registry.update_progress(live, {"heartbeat_at": now + 95})
+    assert reap_lost_jobs(registry, ws, send, now + 100) == [(lost, "failed")]
+    job = registry.get_job(lost)
+    assert job.status == "failed" and "lost 2 time(s)" in job.error
+    assert registry.get_job(live).status == "running"
+
+
+def test_monitor_throttles_progress_and_sees_cancel(registry: Registry, settings: Settings) -> None:
+    from sdp.train import Progress
+
+    rt = Runtime(settings, WorkerSettings(progress_interval_s=30))
+    try:
+        job_id = registry.create_job("learn", "a", {"mode": "base"})
+        registry.mark_running(job_id)
+        m = Monitor(rt, job_id)
+        m.write({})
+        for step in range(1, 11):
+            m.train_progress(Progress(step, 10, float(step), 1e-3, 100.0, 1.0, "a"))
+        job = registry.get_job(job_id)
+        assert job.progress["step"] == 10 and job.progress["loss"] == 5.5  # the mean since the last write
+        assert [h["step"] for h in job.history] == [10]  # one write in 30 s, plus the last step
+        assert not m.should_cancel()
+        registry.request_cancel(job_id)
+        assert not m.should_cancel()  # read at most once per interval
+        m._last_check = 0.0
+        assert m.should_cancel()
+    finally:
+        rt.close()
+
+
+def test_execute_in_process(registry: Registry, settings: Settings) -> None:
+    """The job body without Celery: a base stage registers; a dataset that does not fit fails with a
+    clear error; a second delivery of a finished job is skipped."""
+    ws = WorkerSettings(
+        model_config_overrides=TINY_MODEL, train_config_overrides=FAST_TRAIN, progress_interval_s=0.1
+    )
+    rt = Runtime(settings, ws)
+    sent: list[tuple[str, str]] = []
+    try:
+        sha = registry.add_dataset(dataset_bytes(0)).sha256
+        job_id = registry.create_job(
+            "learn", "a", {"dataset": sha, "mode": "base", "steps": 6, "evaluate_episodes": 3}
+        )
+        assert execute(job_id, lambda k, j: sent.append((k, j)) or j, rt) == "succeeded"
+        job = registry.get_job(job_id)
+        assert job.result["version"] == 1 and job.result["experts"] == [0, 1, 2, 3]
+        assert job.result["params"]["trainable"] == job.result["params"]["total"]
+        assert sent == [("evaluate", job.result["evaluate_job"])]
+        assert registry.get_job(sent[0][1]).params == {"episodes": 3, "version": 1, "after": job_id}
+        assert execute(job_id, lambda k, j: None, rt) == "skipped"
+
+        bad = registry.add_dataset(dataset_bytes(1)).sha256
+        wrong = registry.create_job(
+            "learn", "b", {"dataset": bad, "mode": "continual", "obs_keys": ["cube_pos"]}
+        )
+        assert execute(wrong, lambda k, j: None, rt) == "failed"
+        error = registry.get_job(wrong).error
+        assert "cube_pos" in error and json.dumps(error)
+    finally:
+        rt.close()
