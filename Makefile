@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 DATA_DIR ?= ./sdp-data
 
-.PHONY: help venv test lint typecheck pytest demo demo-stop tables bench clean system-deps
+.PHONY: help venv test lint typecheck pytest demo demo-stop tables tables-quick bench clean system-deps
 
 help:  ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-12s %s\n", $$1, $$2}'
@@ -30,8 +30,8 @@ system-deps:  ## headless chromium + chromedriver for the dashboard browser test
 	   || echo "chromium not installed: the browser tests will be skipped")
 
 lint: $(STAMP)  ## ruff lint + format check
-	$(BIN)/ruff check sdp service workers tests benchmarks examples
-	$(BIN)/ruff format --check sdp service workers tests benchmarks examples
+	$(BIN)/ruff check sdp service workers tests benchmarks examples scripts
+	$(BIN)/ruff format --check sdp service workers tests benchmarks examples scripts
 
 typecheck: $(STAMP)  ## mypy on service/ and workers/
 	$(BIN)/mypy service workers
@@ -40,6 +40,25 @@ pytest: $(STAMP)
 	$(BIN)/pytest $(PYTEST_ARGS)
 
 test: $(STAMP) system-deps lint typecheck pytest  ## set up .venv and run lint, mypy and the whole test suite
+
+demo: $(STAMP)  ## the end-to-end demo: demos, sdp serve, lift -> can -> stack; leaves the server running
+	$(BIN)/python scripts/demo.py --data-dir $(DATA_DIR)
+
+demo-stop: $(STAMP)  ## stop the server that `make demo` left running
+	$(BIN)/python scripts/demo.py --stop --data-dir $(DATA_DIR)
+
+tables: $(STAMP)  ## the paper's tables (hours of CPU; resumable): docs/results.md
+	$(BIN)/python benchmarks/paper_tables.py $(TABLES_ARGS)
+
+tables-quick: $(STAMP)  ## smoke test of the tables harness (a few minutes), into ./paper-work/quick
+	$(BIN)/python benchmarks/paper_tables.py --quick --out paper-work/quick
+
+bench: $(STAMP)  ## the speed benchmarks (tables printed, JSON in benchmarks/results/)
+	$(BIN)/python benchmarks/moe_dispatch.py
+	$(BIN)/python benchmarks/train_throughput.py
+	$(BIN)/python benchmarks/serving.py
+	$(BIN)/python benchmarks/dashboard.py
+	$(BIN)/python benchmarks/rollouts.py
 
 clean:  ## remove caches (keeps .venv and data)
 	rm -rf .pytest_cache .ruff_cache .mypy_cache

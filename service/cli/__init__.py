@@ -17,12 +17,7 @@ app = typer.Typer(
 
 def _register() -> None:
     # Imported here so that `sdp --help` stays fast and each module stays independent.
-    import service.cli.client_cmds  # noqa: F401
-    import service.cli.serve  # noqa: F401
-    import service.cli.task_cmds  # noqa: F401
-    from service.cli import db, demos  # noqa: F401
-    from service.cli import worker  # noqa: F401
-
+    from service.cli import client_cmds, db, demos, serve, task_cmds, worker  # noqa: F401
 
 def main() -> None:
     _register()
