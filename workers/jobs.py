@@ -30,10 +30,11 @@ Send = Callable[[str, str], str | None]  # (kind, job id) -> broker task id
 DEFAULT_EVAL_EPISODES = 10
 
 
-def execute(job_id: str, send: Send, rt: Runtime | None = None) -> str:
+def execute(job_id: str, send: Send, rt: Runtime | None = None, retried: bool = False) -> str:
     """Run a delivered job to its end. Returns the job's final status, or "skipped" when this
     delivery must not run it (see workers.runtime.claim). Raises DatabaseUnavailable when the
-    registry stays unreachable (the Celery task then retries)."""
+    registry stays unreachable; the Celery task then retries, with `retried=True`: that delivery
+    takes the job over from the attempt that gave up, whose heartbeat is still recent."""
     rt = rt or runtime()
     reg = rt.registry
     try:
@@ -41,11 +42,14 @@ def execute(job_id: str, send: Send, rt: Runtime | None = None) -> str:
     except NotFound:
         log.error("job %s is not in the registry; dropping its message", job_id)
         return "skipped"
-    why = claim(job, rt.ws)
+    if job.done:
+        why: str | None = f"it has already {job.status}"
+    else:
+        why = None if retried else claim(job, rt.ws)
     if why is not None:
         log.info("job %s: not run by this delivery, %s", job_id, why)
         return "skipped"
-    if job.status == "running" and job.attempts >= rt.ws.max_attempts:
+    if job.status == "running" and job.attempts >= rt.ws.max_attempts and not retried:
         rt.retry(lambda: reg.finish_job(job_id, "failed", error=lost_error(job.attempts)), "ending the job")
         return "failed"
     if not rt.retry(lambda: reg.mark_running(job_id), "starting the job"):

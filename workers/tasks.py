@@ -33,7 +33,8 @@ def _run(task: Task, job_id: str) -> str:
     from workers.runtime import DatabaseUnavailable
 
     try:
-        return execute(job_id, lambda kind, jid: send_job(task.app, kind, jid))
+        retried = bool(task.request.retries)  # our own retry after DatabaseUnavailable
+        return execute(job_id, lambda kind, jid: send_job(task.app, kind, jid), retried=retried)
     except DatabaseUnavailable as e:
         log.error("job %s: %s; the task will retry in %d s", job_id, e, DB_RETRY_COUNTDOWN_S)
         raise task.retry(exc=e, countdown=DB_RETRY_COUNTDOWN_S, max_retries=DB_MAX_RETRIES) from e

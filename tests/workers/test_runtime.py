@@ -183,5 +183,25 @@ def test_execute_in_process(registry: Registry, settings: Settings) -> None:
         assert execute(wrong, lambda k, j: None, rt) == "failed"
         error = registry.get_job(wrong).error
         assert "cube_pos" in error and json.dumps(error)
+
+        # a job whose worker was lost on each of its SDP_MAX_ATTEMPTS starts is failed, not run again
+        doomed = registry.create_job("learn", "c", {"dataset": bad, "mode": "continual"})
+        for _ in range(ws.max_attempts):
+            registry.mark_running(doomed)
+        registry.update_progress(doomed, {"worker": "elsewhere:1", "heartbeat_at": time.time() - 1e4})
+        assert execute(doomed, lambda k, j: None, rt) == "failed"
+        assert "lost 3 time(s)" in registry.get_job(doomed).error
     finally:
         rt.close()
+
+
+def test_worker_processes_get_passive_openmp(tmp_path: Path) -> None:
+    """OMP_WAIT_POLICY=PASSIVE reaches a worker child before torch loads, unless the user set it."""
+    from workers.run import worker_env
+
+    env = worker_env(Settings(data_dir=tmp_path), {})
+    assert env["OMP_WAIT_POLICY"] == os.environ.get("OMP_WAIT_POLICY", "PASSIVE")
+    assert env["SDP_DATA_DIR"] == str(tmp_path.resolve())
+    import workers.celery_app  # noqa: F401  (what `celery -A workers.celery_app` imports first)
+
+    assert os.environ["OMP_WAIT_POLICY"]

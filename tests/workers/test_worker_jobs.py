@@ -142,16 +142,13 @@ def test_a_job_delivered_twice_registers_once(stack: Stack, base: object) -> Non
 
 @pytest.mark.slow
 def test_evaluate_job_rolls_out_in_robosuite(stack: Stack, base: object) -> None:
-    """A task trained on Lift-shaped demos (router-only transfer) asks for an evaluation; an
-    evaluate job rolls it out in robosuite, in two rollout processes."""
+    """A task trained on Lift-shaped demos (router-only transfer) is rolled out in robosuite by an
+    evaluate job, in two rollout processes. (That a learn job queues the evaluation it asks for is
+    checked in test_runtime.py.)"""
     reg = stack.registry
-    job_id = stack.learn("lift", lift_like_dataset(), mode="transfer", steps=10, evaluate_episodes=2)
+    job_id = stack.learn("lift", lift_like_dataset(), mode="transfer", steps=10)
     job = stack.wait(job_id)
     assert job.status == "succeeded", job.error
-    queued = reg.get_job(job.result["evaluate_job"])  # the evaluation its learn job asked for
-    assert queued.kind == "evaluate" and queued.params["episodes"] == 2 and queued.params["version"] == 1
-    if not queued.done:  # full-length episodes: too slow here; a short one follows
-        reg.request_cancel(queued.id)
     eval_id = stack.submit("evaluate", "lift", {"version": 1, "episodes": 2, "max_steps": 24, "seed": 1})
     done = stack.wait(eval_id, timeout=300)
     assert done.status == "succeeded", done.error
@@ -167,7 +164,6 @@ def test_evaluate_job_rolls_out_in_robosuite(stack: Stack, base: object) -> None
         assert row.trace, "the routing trace of one episode is stored"
         first = row.trace[0]
         assert len(first["scores"]) == 2 and len(first["candidates"]) == 2  # one per MoE layer
-    assert stack.wait(queued.id, timeout=300).status in ("cancelled", "succeeded")
 
 
 @pytest.mark.slow
