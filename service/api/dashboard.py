@@ -11,7 +11,8 @@ from pathlib import Path as FsPath
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Path, Query
-from fastapi.responses import FileResponse, HTMLResponse
+from fastapi.responses import FileResponse, HTMLResponse, Response
+from pydantic import BaseModel
 from sqlalchemy.orm import Session
 
 from service.api import responses
@@ -24,6 +25,7 @@ from service.errors import ApiError
 from service.registry import Registry, RegistryError
 
 log = logging.getLogger("sdp.service.dashboard")
+NO_CACHE = {"Cache-Control": "no-store"}
 router = APIRouter(prefix="/dashboard", tags=["dashboard"])
 STATIC = FsPath(__file__).resolve().parent.parent / "static"
 STATIC_FILES = {"dashboard.css": "text/css", "dashboard.js": "text/javascript"}
@@ -33,23 +35,26 @@ EvalId = Annotated[
     int | None,
     Query(ge=0, description="Evaluation id (one holding a routing trace); default the newest.", examples=[1]),
 ]
-NO_CACHE = {"Cache-Control": "no-store"}
 
 
-def _read(registry: Registry, fn: Callable[[Session], Any]) -> Any:
+def _read(registry: Registry, fn: Callable[[Session], BaseModel]) -> Response:
+    """Run one view's queries in a read transaction and send the model as JSON. The model is already
+    validated, so it is serialized once here (FastAPI would dump, re-validate and dump it again);
+    `response_model` on each route still documents it in OpenAPI."""
     with read_session(registry.session_factory) as s:
-        return fn(s)
+        model = fn(s)
+    return Response(model.model_dump_json(), media_type="application/json", headers=NO_CACHE)
 
 
 # -- JSON ------------------------------------------------------------------------------------------
 @router.get("/api/overview", summary="Dashboard: registry overview", response_model=m.Overview)
-def api_overview(registry: RegistryDep) -> m.Overview:
+def api_overview(registry: RegistryDep) -> Response:
     """Counts: tasks, stages, experts per layer, evaluations, jobs per status; the model's shape."""
     return _read(registry, queries.overview)
 
 
 @router.get("/api/tasks", summary="Dashboard: tasks", response_model=m.TasksView)
-def api_tasks(registry: RegistryDep) -> m.TasksView:
+def api_tasks(registry: RegistryDep) -> Response:
     """Each task's served version, the stage that made it, its parameters and its evaluations."""
     return _read(registry, queries.tasks)
 
@@ -57,7 +62,7 @@ def api_tasks(registry: RegistryDep) -> m.TasksView:
 @router.get(
     "/api/usage", summary="Dashboard: expert usage", response_model=m.UsageView, responses=responses(422)
 )
-def api_usage(registry: RegistryDep, layer: Layer = 0) -> m.UsageView:
+def api_usage(registry: RegistryDep, layer: Layer = 0) -> Response:
     """Task x expert selection frequency in one layer (current versions), and every expert's origin."""
     return _read(registry, lambda s: queries.usage(s, layer))
 
@@ -68,13 +73,13 @@ def api_usage(registry: RegistryDep, layer: Layer = 0) -> m.UsageView:
     response_model=m.SkillsView,
     responses=responses(404, 422),
 )
-def api_skills(registry: RegistryDep, evaluation: EvalId = None, layer: Layer = 0) -> m.SkillsView:
+def api_skills(registry: RegistryDep, evaluation: EvalId = None, layer: Layer = 0) -> Response:
     """Router scores per candidate expert at every policy call of an evaluated episode."""
     return _read(registry, lambda s: queries.skills(s, evaluation, layer))
 
 
 @router.get("/api/continual", summary="Dashboard: continual success matrix", response_model=m.ContinualView)
-def api_continual(registry: RegistryDep) -> m.ContinualView:
+def api_continual(registry: RegistryDep) -> Response:
     """Rows: after stage i; columns: tasks; cells: an evaluation of the task's version at that point."""
     return _read(registry, library.continual)
 
@@ -82,15 +87,20 @@ def api_continual(registry: RegistryDep) -> m.ContinualView:
 @router.get(
     "/api/pool", summary="Dashboard: expert pool", response_model=m.PoolView, responses=responses(422)
 )
-def api_pool(registry: RegistryDep, layer: Layer = 0) -> m.PoolView:
+def api_pool(registry: RegistryDep, layer: Layer = 0) -> Response:
     """Pool growth per stage; who may select and who does select each expert; rarely selected ones."""
     return _read(registry, lambda s: library.pool(s, layer))
 
 
 @router.get("/api/jobs", summary="Dashboard: jobs", response_model=m.JobsView)
-def api_jobs(registry: RegistryDep) -> m.JobsView:
+def api_jobs(
+    registry: RegistryDep,
+    history: Annotated[
+        bool, Query(description="Include loss curves (the page's poller leaves them out).")
+    ] = True,
+) -> Response:
     """Queued and running jobs with progress and loss curves, then recent finished ones with errors."""
-    return _read(registry, jobs_data.jobs)
+    return _read(registry, lambda s: jobs_data.jobs(s, history=history))
 
 
 # -- HTML ------------------------------------------------------------------------------------------

@@ -66,8 +66,8 @@ def success_chart(view: m.TasksView) -> str:
 def matrix_chart(view: m.ContinualView) -> str:
     left, top, cw, ch = 250, 78, 132, 58
     cols, rows = view.tasks, view.rows
-    width = max(left + cw * len(cols) + 24, left + 240 + 430)
-    height = top + ch * len(rows) + 110
+    width = max(left + cw * len(cols) + 24, left + 240 + 540)
+    height = top + ch * len(rows) + 120
     svg = Svg(width, height, "Continual success matrix", "chart matrix")
     svg.title(
         "Success rate of every task after each stage (continual-learning matrix)",
@@ -197,7 +197,14 @@ def matrix_chart(view: m.ContinualView) -> str:
     svg.text(
         x,
         ly + 40,
-        "*: measured after a later stage (same version: stages never change older tasks)",
+        "*: measured after a later stage (the same version: stages never change older tasks)",
+        size=11,
+        fill=MUTED,
+    )
+    svg.text(
+        x,
+        ly + 58,
+        "a fall at an unchanged version is evaluation noise (compare the 95% CIs)",
         size=11,
         fill=MUTED,
     )
@@ -262,8 +269,8 @@ def growth_chart(view: m.PoolView) -> str:
 
 def membership_chart(view: m.PoolView) -> str:
     """Rows: tasks; columns: experts. Filled dot: the task's router picks it (area ~ frequency);
-    ring: may pick it but never does; nothing: cannot. Below: each expert's share of all picks,
-    with the pruning-hint threshold."""
+    ring: may pick it but never does; nothing: cannot. Below: each expert's usage relative to a
+    uniform router, averaged over the routers that can pick it, with the pruning-hint threshold."""
     ex, tasks = view.experts, view.tasks
     n = max(len(ex), 1)
     left, top = 120, 76
@@ -281,8 +288,9 @@ def membership_chart(view: m.PoolView) -> str:
     )
     svg.title(
         f"Who can select each expert, and who does — MoE layer {view.layer}",
-        f"filled dot: picked by that task's router (area ∝ frequency); ring: a candidate never picked; "
-        f"blank: cannot select. Red: rarely selected (< 1/(2·C) = {100 * view.rare_threshold:.2f}% of picks)",
+        "dot: picked by that task's router (area ∝ frequency); ring: a candidate never picked; blank: "
+        "cannot select. Bars: usage vs a uniform router (1/C), mean over the routers that can pick it; "
+        "red: under ½× (< 1/(2·C)), rarely selected",
     )
     fmax = max((f for t in tasks for f in view.frequency.get(t, {}).values()), default=1.0) or 1.0
     for r, t in enumerate(tasks):
@@ -306,26 +314,29 @@ def membership_chart(view: m.PoolView) -> str:
                     f'<circle cx="{cx:.1f}" cy="{y:.1f}" r="3" fill="none" stroke="{MUTED}">'
                     f"<title>{t} may select expert {e.id} but never does</title></circle>"
                 )
-    # share of all picks, with the threshold
+    # usage relative to a uniform router, with the threshold
     y0 = top + grid_h + 40 + bar_h
-    smax = max((e.share for e in ex), default=0.0)
-    yt = nice_ticks(0, max(smax, view.rare_threshold * 2) * 1.05, 3)
+    umax = max((e.usage for e in ex), default=0.0)
+    yt = nice_ticks(0, max(umax, 1.0) * 1.05, 4)
     ys = Linear(0, yt[-1], y0, y0 - bar_h)
-    y_axis(svg, ys, yt, left, left + cw * n, "share of picks", lambda v: f"{100 * v:.2g}%")
+    y_axis(svg, ys, yt, left, left + cw * n, "usage (×uniform)", lambda v: f"{v:.2g}×")
+    svg.line(left, ys(1), left + cw * n + 4, ys(1), MUTED, 1, stroke_dasharray="2 3")
+    svg.text(left + cw * n + 8, ys(1) - 3, "uniform (1/C)", size=10, fill=MUTED)
     for i, e in enumerate(ex):
         x = left + cw * i
         fill = RED if e.rare else stage_color(e.stage_index)
         tip = (
-            f"expert {e.id}: {100 * e.share:.2f}% of all picks; candidate of {len(e.candidate_of)} task(s), "
-            f"picked by {len(e.selected_by)}" + (" — rarely selected" if e.rare else "")
+            f"expert {e.id}: {e.usage:.2f}× a uniform router's share, averaged over the "
+            f"{len(e.candidate_of)} router(s) that can select it ({len(e.selected_by)} do); "
+            f"{100 * e.share:.2f}% of all picks" + (" — rarely selected" if e.rare else "")
         )
-        svg.rect(x + cw * 0.15, ys(e.share), cw * 0.7, y0 - ys(e.share), fill, tip, class_="bar")
+        svg.rect(x + cw * 0.15, ys(e.usage), cw * 0.7, y0 - ys(e.usage), fill, tip, class_="bar")
     th = ys(view.rare_threshold)
     svg.line(left, th, left + cw * n + 4, th, RED, 1, stroke_dasharray="5 3")
-    svg.text(left + cw * n + 8, th, "rare below 1/(2·C)", size=10, fill=RED, baseline="middle")
+    svg.text(left + cw * n + 8, th + 10, "rare: below ½×", size=10, fill=RED)
     every = next((k for k in (1, 2, 4, 5, 8, 10, 16, 20, 32) if cw * k >= 22), 32)
     for i, e in enumerate(ex):
-        if i % every == 0 or i == n - 1:
+        if i % every == 0 or e.rare and cw >= 14:
             svg.text(
                 left + cw * i + cw / 2, y0 + 14, e.id, size=10, anchor="middle", fill=RED if e.rare else MUTED
             )

@@ -44,12 +44,12 @@ def stage_legend(
     """Swatches for the stages that made the experts shown; returns the y below them."""
     seen = sorted({e.stage_index for e in experts})
     svg.text(x, y, "made by stage:", size=11, fill=MUTED)
-    cx = x + 88
+    cx = x + 96
     for i in seen:
         label = stage_names.get(i, f"stage {i}")
         if cx + 6.5 * len(label) + 40 > svg.w - 10:
             y += 18
-            cx = x + 88
+            cx = x + 96
         cx = swatch(svg, cx, y, stage_color(i), label)
     return y + 18
 
@@ -88,7 +88,7 @@ def heatmap(view: m.UsageView) -> str:
     every = _label_every(n, cw)
     for e in experts:
         i = col[e.id]
-        if i % every == 0 or i == n - 1:
+        if i % every == 0:
             svg.text(left + i * cw + cw / 2, top - 6, e.id, size=10, anchor="middle", fill=MUTED)
     hatch = svg.hatch()
     for r, row in enumerate(rows):
@@ -145,7 +145,8 @@ def histogram(
     ys = Linear(0, ticks[-1], height - bottom, top)
     svg = Svg(width, height, f"Selection frequency of task {row.task}, layer {view.layer}", "chart histogram")
     svg.title(
-        f"{row.task} v{row.version} — layer {view.layer}", f"{len(cells)} candidate experts, top-{view.top_k}"
+        f"{row.task} v{row.version} — layer {view.layer}",
+        f"{len(cells)} candidate experts, top-{view.top_k}; dashed: a uniform router (1/{n})",
     )
     y_axis(svg, ys, ticks, left, width - right, "share of picks", _pct_tick)
     for i, c in enumerate(cells):
@@ -167,7 +168,7 @@ def histogram(
     xs = Linear(0, n, left, width - right)
     svg.line(left, ys(0), width - right, ys(0), MUTED)
     for i, c in enumerate(cells):
-        if i % every == 0 or i == n - 1:
+        if i % every == 0:
             svg.text(xs(i + 0.5), ys(0) + 14, c.expert, size=10, anchor="middle", fill=MUTED)
     svg.text(left + plot_w / 2, height - 16, "expert id", size=12, anchor="middle")
     return svg.render()

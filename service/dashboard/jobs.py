@@ -8,9 +8,14 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from service.dashboard import schemas as m
-from service.dashboard.queries import HISTORY_POINTS, RECENT_JOBS
+from service.dashboard.cache import LRU
+from service.dashboard.queries import HISTORY_POINTS, RECENT_CURVES, RECENT_JOBS
 from service.models import Job
 from service.registry.types import ACTIVE_STATUSES
+
+# Thinned loss curves by (job id, updated_at): `updated_at` changes with every progress report, so
+# finished jobs hit the cache on every call and their (up to 5000-point) histories are decoded once.
+CURVES: LRU[list[m.LossPoint]] = LRU(256)
 
 
 def thin(points: list[Any], n: int = HISTORY_POINTS) -> list[Any]:
@@ -21,11 +26,21 @@ def thin(points: list[Any], n: int = HISTORY_POINTS) -> list[Any]:
     return [points[int(i * stride)] for i in range(n - 1)] + [points[-1]]
 
 
+def loss_points(history: Any) -> list[m.LossPoint]:
+    """The loss curve of a job's history: valid {step, loss} points, thinned."""
+    pts = [
+        m.LossPoint(step=int(h["step"]), loss=float(h["loss"]))
+        for h in thin(list(history or []))
+        if isinstance(h, dict) and _num(h.get("step")) is not None and _num(h.get("loss")) is not None
+    ]
+    return pts
+
+
 def _num(x: Any) -> float | None:
     return float(x) if isinstance(x, (int, float)) and not isinstance(x, bool) else None
 
 
-def job_row(j: Any) -> m.JobRow:
+def job_row(j: Any, history: list[m.LossPoint] | None = None) -> m.JobRow:
     p = j.progress or {}
     step, total = _num(p.get("step")), _num(p.get("total_steps"))
     frac = None
@@ -33,11 +48,6 @@ def job_row(j: Any) -> m.JobRow:
         frac = min(max(step / total, 0.0), 1.0)
     if j.status == "succeeded":
         frac = 1.0
-    history = [
-        m.LossPoint(step=int(h["step"]), loss=float(h["loss"]))
-        for h in thin(list(j.history or []))
-        if isinstance(h, dict) and _num(h.get("step")) is not None and _num(h.get("loss")) is not None
-    ]
     return m.JobRow(
         id=j.id,
         kind=j.kind,
@@ -48,7 +58,7 @@ def job_row(j: Any) -> m.JobRow:
         loss=_num(p.get("loss")),
         eta_s=_num(p.get("eta_s")),
         fraction=frac,
-        history=history,
+        history=history or [],
         error=j.error,
         created_at=j.created_at,
         started_at=j.started_at,
@@ -57,14 +67,16 @@ def job_row(j: Any) -> m.JobRow:
     )
 
 
-def jobs(s: Session, recent: int = RECENT_JOBS) -> m.JobsView:
+def jobs(s: Session, recent: int = RECENT_JOBS, history: bool = True) -> m.JobsView:
+    """Queued and running jobs (oldest first), then the `recent` most recently updated others. Loss
+    histories are read for the active jobs and the RECENT_CURVES newest others only (`history`
+    False: for none, what the page's 1 s poller asks for)."""
     cols = (
         Job.id,
         Job.kind,
         Job.task,
         Job.status,
         Job.progress,
-        Job.history,
         Job.error,
         Job.created_at,
         Job.started_at,
@@ -78,4 +90,20 @@ def jobs(s: Session, recent: int = RECENT_JOBS) -> m.JobsView:
         .order_by(Job.updated_at.desc(), Job.id)
         .limit(recent)
     ).all()
-    return m.JobsView(active=len(active), jobs=[job_row(j) for j in [*active, *done]])
+    curves: dict[str, list[m.LossPoint]] = {}
+    if history:
+        wanted = {j.id: j.updated_at for j in [*active, *done[:RECENT_CURVES]]}
+        missing = []
+        for job_id, at in wanted.items():
+            got = CURVES.get((job_id, at))
+            if got is None:
+                missing.append(job_id)
+            else:
+                curves[job_id] = got
+        if missing:
+            fetched = s.execute(select(Job.id, Job.updated_at, Job.history).where(Job.id.in_(missing)))
+            for r in fetched:
+                curves[r.id] = loss_points(r.history)
+                CURVES.put((r.id, r.updated_at), curves[r.id])
+    rows = [job_row(j, curves.get(j.id)) for j in [*active, *done]]
+    return m.JobsView(active=len(active), jobs=rows)

@@ -13,6 +13,8 @@ from service.dashboard.queries import StageInfo, _check_layer, _current_frequenc
 from service.models import Evaluation, Expert
 from service.registry.types import TRUNK_STAGES
 
+RARE_USAGE = 0.5  # flagged below half a uniform router's share, 1/(2 C): see `pool`
+
 
 # -- continual success matrix ----------------------------------------------------------------------
 def _pick(evals: list[Any], until: Any) -> tuple[Any | None, bool]:
@@ -92,9 +94,15 @@ def _trunk_after(st: list[StageInfo]) -> list[str | None]:
 
 def pool(s: Session, layer: int = 0) -> m.PoolView:
     """Growth of the pool per stage and, for the experts on the live trunk in one layer, which tasks
-    may select them (candidates), which do (frequency > 0), and which are rarely selected:
-    an expert is flagged when its share of all selections (its frequency averaged over the tasks,
-    each task's frequencies summing to 1) is under half the uniform share, 1 / (2 C)."""
+    may select them (candidates), which do (frequency > 0), and which are rarely selected.
+
+    Rarely selected (the paper's pruning hint): a router with C candidates that picked uniformly
+    would give each 1/C of its selections. An expert's usage is its frequency times C, averaged
+    over the routers that can select it (1 = uniform). It is flagged under 1/2, i.e. when on
+    average it gets less than 1/(2 C) of those routers' selections. Averaging over the routers that
+    *can* select it, not over all tasks, keeps the experts of recent stages (which older routers
+    cannot select) from being flagged just for being new. An expert no current router can select
+    is flagged too. `share` is the plain share of all selections (frequency averaged over all tasks)."""
     st = stages(s)
     n_layers, _ = _shape(st, s)
     _check_layer(layer, n_layers)
@@ -128,13 +136,13 @@ def pool(s: Session, layer: int = 0) -> m.PoolView:
         freq[r.task][r.expert_id] = r.frequency
     live_ids = {r.expert_id for r in experts}
     task_names = sorted(t for t, f in freq.items() if live_ids & set(f))
-    C = max(len(experts), 1)
-    threshold = 1.0 / (2 * C)
+    n_cand = {t: len(freq[t]) for t in task_names}
     out = []
     for r in experts:
         cand = [t for t in task_names if r.expert_id in freq[t]]
         sel = [t for t in cand if freq[t][r.expert_id] > 0]
         share = sum(freq[t].get(r.expert_id, 0.0) for t in task_names) / max(len(task_names), 1)
+        usage = sum(freq[t][r.expert_id] * n_cand[t] for t in cand) / len(cand) if cand else 0.0
         out.append(
             m.PoolExpert(
                 id=r.expert_id,
@@ -142,7 +150,8 @@ def pool(s: Session, layer: int = 0) -> m.PoolView:
                 candidate_of=cand,
                 selected_by=sel,
                 share=share,
-                rare=share < threshold,
+                usage=usage,
+                rare=usage < RARE_USAGE,
             )
         )
     return m.PoolView(
@@ -151,6 +160,6 @@ def pool(s: Session, layer: int = 0) -> m.PoolView:
         stages=growth,
         experts=out,
         tasks=task_names,
-        rare_threshold=threshold,
+        rare_threshold=RARE_USAGE,
         frequency={t: freq[t] for t in task_names},
     )

@@ -113,22 +113,22 @@ def pool_html(view: m.PoolView) -> str:
     if not view.stages:
         return empty("The expert pool is empty: a base stage makes the first experts.")
     rare = [e for e in view.experts if e.rare]
+    rule = (
+        "usage under ½× a uniform router, i.e. under 1/(2·C) of the selections of the routers that can "
+        "pick it, C being each router's candidate count"
+    )
     if rare:
-        items = ", ".join(
-            f"<b>{e.id}</b> ({100 * e.share:.2f}%, picked by {len(e.selected_by)} of {len(e.candidate_of)} "
-            "candidate routers)"
-            for e in rare[:24]
+        ids = ", ".join(
+            f'<b title="{e.usage:.2f}× uniform; picked by {len(e.selected_by)} of its '
+            f'{len(e.candidate_of)} routers">{e.id}</b>'
+            for e in rare
         )
         note = (
-            f'<p class="flag">Rarely selected in layer {view.layer} (share of all picks &lt; 1/(2·C) = '
-            f"{100 * view.rare_threshold:.2f}%, C = {len(view.experts)}): {items}"
-            f"{' …' if len(rare) > 24 else ''}. The paper suggests such experts can be pruned or merged.</p>"
+            f'<p class="flag">{len(rare)} of {len(view.experts)} experts of layer {view.layer} are rarely '
+            f"selected ({rule}): {ids}. The paper suggests such experts can be pruned or merged.</p>"
         )
     else:
-        note = (
-            f'<p class="note">No rarely selected expert in layer {view.layer}: every one gets at least '
-            f"1/(2·C) = {100 * view.rare_threshold:.2f}% of all picks.</p>"
-        )
+        note = f'<p class="note">No rarely selected expert in layer {view.layer} ({rule}).</p>'
     return (
         f'<div class="pair"><figure>{growth_chart(view)}</figure></div>'
         f'<figure class="wide">{membership_chart(view)}</figure>{note}'
@@ -151,7 +151,7 @@ def job_card(j: m.JobRow) -> str:
     curve = f'<figure class="loss">{loss_chart(j)}</figure>' if j.history or j.kind != "evaluate" else ""
     error = f'<pre class="job-error">{esc(j.error)}</pre>' if j.error else ""
     return (
-        f'<div class="job" data-job="{esc(j.id)}" data-status="{esc(j.status)}" data-history="{len(j.history)}">'
+        f'<div class="job" data-job="{esc(j.id)}" data-status="{esc(j.status)}" data-step="{j.step if j.step is not None else ""}">'
         f'<div class="job-head"><b>{esc(j.kind)}</b> {esc(j.task)} <span class="status {esc(j.status)}">'
         f'{esc(j.status)}</span> <code title="{esc(j.id)}">{esc(j.id[:8])}</code>'
         f" <small>queued {_when(j.created_at)}</small></div>"

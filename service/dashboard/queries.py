@@ -8,6 +8,7 @@ functions take an open Session and return the pydantic models of `schemas`.
 from __future__ import annotations
 
 from collections import defaultdict
+from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import datetime
 from typing import Any
@@ -16,6 +17,7 @@ from sqlalchemy import ColumnElement, Text, and_, cast, func, select
 from sqlalchemy.orm import Session
 
 from service.dashboard import schemas as m
+from service.dashboard.cache import LRU
 from service.models import Alias, Evaluation, Expert, Job, RouterCandidate, RouterVersion, Stage, Task
 from service.registry.types import JOB_STATUSES, InvalidInput, NotFound
 
@@ -28,6 +30,7 @@ START_COMMANDS = [
     "sdp evaluate lift --episodes 50             # success rate in simulation",
 ]
 RECENT_JOBS = 12  # finished jobs shown below the active ones
+RECENT_CURVES = 4  # of those, how many show their loss curve (histories are up to 5000 points)
 HISTORY_POINTS = 300  # loss-curve points sent per job
 
 
@@ -103,12 +106,36 @@ def _has_trace() -> ColumnElement[bool]:
     return and_(Evaluation.trace.is_not(None), text.not_in(["null", "[]"]))
 
 
+# (evaluation id, job id, created_at) -> holds a trace. The test reads the whole trace column (the
+# JSON type stores None as 'null'), so it is done once per evaluation; evaluations are only inserted.
+HAS_TRACE: LRU[bool] = LRU(4096)
+
+
+def trace_flags(s: Session, rows: Sequence[Any]) -> dict[int, bool]:
+    """Whether each evaluation row (with id, job_id, created_at) holds a routing trace."""
+    out: dict[int, bool] = {}
+    missing: dict[int, tuple[int, str, Any]] = {}
+    for r in rows:
+        key = (r.id, r.job_id, r.created_at)
+        got = HAS_TRACE.get(key)
+        if got is None:
+            missing[r.id] = key
+        else:
+            out[r.id] = got
+    if missing:
+        q = select(Evaluation.id, _has_trace()).where(Evaluation.id.in_(sorted(missing)))
+        for eid, flag in s.execute(q):
+            out[eid] = bool(flag)
+            HAS_TRACE.put(missing[eid], bool(flag))
+    return out
+
+
 def _current() -> Any:
     """Join condition: the aliased (served) version of a task."""
     return and_(Alias.task == RouterVersion.task, Alias.version == RouterVersion.version)
 
 
-def _eval_summary(r: Any) -> m.EvalSummary:
+def _eval_summary(r: Any, has_trace: bool) -> m.EvalSummary:
     return m.EvalSummary(
         id=r.id,
         version=r.version,
@@ -116,7 +143,7 @@ def _eval_summary(r: Any) -> m.EvalSummary:
         episodes=r.episodes,
         ci95=(r.ci_low, r.ci_high),
         created_at=r.created_at,
-        has_trace=bool(r.has_trace),
+        has_trace=has_trace,
     )
 
 
@@ -169,13 +196,15 @@ def tasks(s: Session) -> m.TasksView:
             Evaluation.ci_low,
             Evaluation.ci_high,
             Evaluation.created_at,
-            _has_trace().label("has_trace"),
+            Evaluation.job_id,
         )
         .join(Alias, and_(Alias.task == Evaluation.task, Alias.version == Evaluation.version))
         .order_by(Evaluation.created_at.desc(), Evaluation.id.desc())
     )
-    for r in s.execute(q):
-        evals[r.task].append(_eval_summary(r))
+    found = s.execute(q).all()
+    flags = trace_flags(s, found)
+    for r in found:
+        evals[r.task].append(_eval_summary(r, flags[r.id]))
     rows = []
     for t in s.execute(select(Task.name, Task.env).order_by(Task.name)):
         rv = current.get(t.name)
@@ -234,25 +263,75 @@ def usage(s: Session, layer: int = 0) -> m.UsageView:
     n_layers, top_k = _shape(st, s)
     _check_layer(layer, n_layers)
     index = {x.job_id: x.index for x in st}
-    rows: dict[str, m.UsageRow] = {}
+    cells: dict[tuple[str, int], list[m.UsageCell]] = {}
     for r in _current_frequencies(s, layer):
-        row = rows.setdefault(r.task, m.UsageRow(task=r.task, version=r.version, cells=[]))
-        row.cells.append(m.UsageCell(expert=r.expert_id, frequency=r.frequency))
+        cells.setdefault((r.task, r.version), []).append(
+            m.UsageCell(expert=r.expert_id, frequency=r.frequency)
+        )
+    rows = [m.UsageRow(task=t, version=v, cells=c) for (t, v), c in cells.items()]
     return m.UsageView(
         layer=layer,
         n_layers=n_layers,
         top_k=top_k,
         experts=_experts_of_layer(s, layer, index),
-        rows=list(rows.values()),
+        rows=rows,
         stage_labels=[x.label for x in st],
     )
 
 
 # -- skills over time (routing trace of one evaluated episode) --------------------------------------
+TraceLayer = tuple[list[int], list[m.TraceSeries], bool | None, int | None]
+TRACES: LRU[TraceLayer] = LRU(32)  # (evaluation id, job id, created_at, layer) -> one layer's series
+
+
+def _trace_layer(row: Any, layer: int) -> TraceLayer:
+    """One layer of a stored trace as per-expert series, and the traced episode's outcome."""
+    trace: list[dict[str, Any]] = row.trace or []
+    steps: list[int] = []
+    scores: list[list[float]] = []
+    cands: list[int] | None = None
+    for point in trace:
+        layers = point.get("scores") or []
+        if layer >= len(layers):
+            continue
+        steps.append(int(point.get("step", len(steps))))
+        scores.append([float(x) for x in layers[layer]])
+        if cands is None:
+            cl = point.get("candidates") or []
+            cands = [int(i) for i in cl[layer]] if layer < len(cl) else list(range(len(layers[layer])))
+    series = []
+    for c, expert in enumerate(cands or []):
+        col = [p[c] if c < len(p) else 0.0 for p in scores]
+        series.append(
+            m.TraceSeries(
+                expert=expert, scores=col, mean=sum(col) / max(len(col), 1), peak=max(col, default=0)
+            )
+        )
+    episode = int((row.summary or {}).get("trace_episode", 0) or 0)
+    ep = next((e for e in row.results or [] if isinstance(e, dict) and e.get("index") == episode), None)
+    success = bool(ep["success"]) if ep and "success" in ep else None
+    n_steps = int(ep["steps"]) if ep and "steps" in ep else None
+    return steps, series, success, n_steps
+
+
 def skills(s: Session, evaluation: int | None = None, layer: int = 0) -> m.SkillsView:
     st = stages(s)
     n_layers, top_k = _shape(st, s)
     _check_layer(layer, n_layers)
+    rows = s.execute(
+        select(
+            Evaluation.id,
+            Evaluation.task,
+            Evaluation.version,
+            Evaluation.created_at,
+            Evaluation.success_rate,
+            Evaluation.episodes,
+            Evaluation.job_id,
+        ).order_by(Evaluation.created_at.desc(), Evaluation.id.desc())
+    ).all()
+    flags = trace_flags(s, rows)
+    traced = [r for r in rows if flags[r.id]]
+    job_ids = {r.id: r.job_id for r in traced}
     available = [
         m.TraceEvalRef(
             id=r.id,
@@ -262,18 +341,7 @@ def skills(s: Session, evaluation: int | None = None, layer: int = 0) -> m.Skill
             success_rate=r.success_rate,
             episodes=r.episodes,
         )
-        for r in s.execute(
-            select(
-                Evaluation.id,
-                Evaluation.task,
-                Evaluation.version,
-                Evaluation.created_at,
-                Evaluation.success_rate,
-                Evaluation.episodes,
-            )
-            .where(_has_trace())
-            .order_by(Evaluation.created_at.desc(), Evaluation.id.desc())
-        )
+        for r in traced
     ]
     empty = m.SkillsView(
         available=available,
@@ -296,43 +364,27 @@ def skills(s: Session, evaluation: int | None = None, layer: int = 0) -> m.Skill
         raise NotFound(
             f"evaluation {evaluation} does not exist or holds no routing trace", field="evaluation"
         )
-    row = s.execute(
-        select(Evaluation.trace, Evaluation.results, Evaluation.summary).where(Evaluation.id == evaluation)
-    ).one()
-    trace: list[dict[str, Any]] = row.trace or []
-    steps: list[int] = []
-    scores: list[list[float]] = []
-    cands: list[int] | None = None
-    for point in trace:
-        layers = point.get("scores") or []
-        if layer >= len(layers):
-            continue
-        steps.append(int(point.get("step", len(steps))))
-        scores.append([float(x) for x in layers[layer]])
-        if cands is None:
-            cl = point.get("candidates") or []
-            cands = [int(i) for i in cl[layer]] if layer < len(cl) else list(range(len(layers[layer])))
-    series = []
-    for c, expert in enumerate(cands or []):
-        col = [p[c] if c < len(p) else 0.0 for p in scores]
-        series.append(
-            m.TraceSeries(
-                expert=expert, scores=col, mean=sum(col) / max(len(col), 1), peak=max(col, default=0)
+    key = (evaluation, job_ids[evaluation], chosen.created_at, layer)
+    got = TRACES.get(key)
+    if got is None:
+        row = s.execute(
+            select(Evaluation.trace, Evaluation.results, Evaluation.summary).where(
+                Evaluation.id == evaluation
             )
-        )
+        ).one()
+        got = _trace_layer(row, layer)
+        TRACES.put(key, got)
+    steps, series, success, n_steps = got
     index = {x.job_id: x.index for x in st}
     made = s.execute(select(Expert.expert_id, Expert.job_id).where(Expert.layer == layer)).all()
     expert_stage = {r.expert_id: index.get(r.job_id, 0) for r in made}
-    episode = int((row.summary or {}).get("trace_episode", 0) or 0)
-    results = row.results or []
-    ep = next((e for e in results if isinstance(e, dict) and e.get("index") == episode), None)
     return empty.model_copy(
         update={
             "evaluation": chosen,
             "steps": steps,
             "series": series,
-            "episode_success": bool(ep["success"]) if ep and "success" in ep else None,
-            "episode_steps": int(ep["steps"]) if ep and "steps" in ep else None,
+            "episode_success": success,
+            "episode_steps": n_steps,
             "expert_stage": {e.expert: expert_stage.get(e.expert, 0) for e in series},
         }
     )

@@ -160,8 +160,12 @@ class PoolExpert(BaseModel):
     stage_index: int
     candidate_of: list[str]
     selected_by: list[str] = Field(description="tasks whose router picks it (frequency > 0)")
-    share: float = Field(description="mean frequency over the tasks: its share of all selections")
-    rare: bool
+    share: float = Field(description="mean frequency over all tasks: its share of all selections")
+    usage: float = Field(
+        description="frequency x C (the router's candidate count), averaged over the routers that can "
+        "select it: 1 = what a uniform router gives"
+    )
+    rare: bool = Field(description="usage < rare_threshold: a pruning candidate")
 
 
 class PoolView(BaseModel):
@@ -170,7 +174,9 @@ class PoolView(BaseModel):
     stages: list[PoolStage]
     experts: list[PoolExpert]
     tasks: list[str]
-    rare_threshold: float = Field(description="1 / (2 C), C the experts in the layer")
+    rare_threshold: float = Field(
+        description="0.5: flagged when an expert gets under 1/(2 C) of its routers' selections on average"
+    )
     frequency: dict[str, dict[int, float]] = Field(description="task -> expert id -> frequency")
 
 
@@ -189,7 +195,9 @@ class JobRow(BaseModel):
     loss: float | None
     eta_s: float | None
     fraction: float | None = Field(description="step / total_steps, for the progress bar")
-    history: list[LossPoint] = Field(description="the loss curve, thinned to at most 300 points")
+    history: list[LossPoint] = Field(
+        description="the loss curve, thinned to at most 300 points (active and the newest finished jobs only)"
+    )
     error: str | None
     created_at: datetime
     started_at: datetime | None

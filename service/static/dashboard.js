@@ -91,7 +91,7 @@
 
   function poll() {
     var banner = document.getElementById("poll-error");
-    fetch("/dashboard/api/jobs")
+    fetch("/dashboard/api/jobs?history=false")
       .then(function (r) {
         return r.text().then(function (t) {
           if (!r.ok) throw new Error(errorText("jobs", r.status, t));
@@ -111,7 +111,7 @@
           statuses[job.id] = job.status;
           if (card) {
             updateCard(card, job);
-            if (Number(card.dataset.history) !== job.history.length) grew = true;
+            if (card.dataset.step !== String(job.step === null ? "" : job.step)) grew = true;
           }
         });
         if (structural || (grew && Date.now() - lastCurves > CURVE_REFRESH_MS)) {
