@@ -278,7 +278,7 @@ def membership_chart(view: m.PoolView) -> str:
     rh = 22.0
     grid_h = rh * len(tasks)
     bar_h = 110.0
-    width = max(left + cw * n + 120, 760)
+    width = max(left + cw * n + 120, 900)
     height = top + grid_h + 40 + bar_h + 90
     svg = Svg(
         width,
