@@ -33,8 +33,23 @@ STATIC_FILES = {"dashboard.css": "text/css", "dashboard.js": "text/javascript"}
 Layer = Annotated[int, Query(ge=0, le=1024, description="MoE layer.", examples=[0])]
 EvalId = Annotated[
     int | None,
-    Query(ge=0, description="Evaluation id (one holding a routing trace); default the newest.", examples=[1]),
+    Query(
+        ge=0,
+        le=2**31 - 1,
+        description="Evaluation id (one holding a routing trace); default the newest.",
+        examples=[1],
+    ),
 ]
+
+
+def html_errors(*codes: int) -> dict[int | str, dict[str, Any]]:
+    """`responses(...)` for an HTML route: its errors are still the JSON error body (FastAPI would
+    document them under the route's text/html media type)."""
+    out = responses(*codes)
+    for r in out.values():
+        r.pop("model")
+        r["content"] = {"application/json": {"schema": {"$ref": "#/components/schemas/ErrorBody"}}}
+    return out
 
 
 def _read(registry: Registry, fn: Callable[[Session], BaseModel]) -> Response:
@@ -92,7 +107,7 @@ def api_pool(registry: RegistryDep, layer: Layer = 0) -> Response:
     return _read(registry, lambda s: library.pool(s, layer))
 
 
-@router.get("/api/jobs", summary="Dashboard: jobs", response_model=m.JobsView)
+@router.get("/api/jobs", summary="Dashboard: jobs", response_model=m.JobsView, responses=responses(422))
 def api_jobs(
     registry: RegistryDep,
     history: Annotated[
@@ -143,7 +158,7 @@ def dashboard(registry: RegistryDep) -> HTMLResponse:
     "/views/{view}",
     summary="One dashboard view as an HTML fragment",
     response_class=HTMLResponse,
-    responses=responses(404, 422),
+    responses=html_errors(404, 422),
 )
 def view_fragment(
     registry: RegistryDep,
@@ -163,7 +178,7 @@ def view_fragment(
     return HTMLResponse(html, headers=NO_CACHE)
 
 
-@router.get("/static/{name}", summary="Dashboard assets", include_in_schema=False, responses=responses(404))
+@router.get("/static/{name}", summary="Dashboard assets", include_in_schema=False)
 def static(name: str) -> FileResponse:
     if name not in STATIC_FILES:
         raise ApiError(404, f"no dashboard asset {name!r}; there are {sorted(STATIC_FILES)}", "name")
