@@ -56,11 +56,17 @@
       .finally(function () { body.classList.remove("loading"); });
   }
 
-  function refreshAll() {
-    ["tasks", "usage", "skills", "continual", "pool"].forEach(load);
+  function refreshOverview() {
     fetch("/dashboard/views/overview").then(function (r) { return r.ok ? r.text() : null; }).then(function (t) {
       if (t !== null) document.getElementById("overview").innerHTML = t;
     }).catch(function () {});
+  }
+
+  function refreshAll() {
+    // the first task of an empty registry brings the layer selectors: those come with the page
+    if (!document.querySelector("select[data-view]")) { window.location.reload(); return; }
+    ["tasks", "usage", "skills", "continual", "pool"].forEach(load);
+    refreshOverview();
   }
 
   document.addEventListener("change", function (ev) {
@@ -118,6 +124,7 @@
           lastCurves = Date.now();
           load("jobs");
         }
+        if (structural) refreshOverview();
         if (finished) refreshAll();
       })
       .catch(function (e) {
