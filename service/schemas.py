@@ -144,7 +144,7 @@ class VersionOut(BaseModel):
         description="sha256 of the dataset it was trained on.", examples=[SHA_EXAMPLE]
     )
     trunk: str = Field(description="sha256 of the trunk it runs on.", examples=[SHA_EXAMPLE])
-    params: ParamsOut
+    params: ParamsOut = Field(description="Parameter counts at the end of its stage.")
     candidates: list[int] = Field(description="Candidate experts per layer.", examples=[[12, 12, 12, 12]])
     created_at: datetime = Field(description="When it was registered (UTC).")
 
@@ -172,7 +172,7 @@ class TaskDetail(BaseModel):
     n_action_steps: int | None = Field(description="Ta: actions /act returns.", examples=[8])
     version: int = Field(description="The version /act serves.", examples=[1])
     versions: list[VersionOut] = Field(description="Every version, oldest first.")
-    params: ParamsOut
+    params: ParamsOut = Field(description="Parameter counts of the current version.")
     evaluations: list[EvaluationOut] = Field(description="Evaluations of any version, newest first.")
     created_at: datetime = Field(description="When the task was first registered (UTC).")
 
@@ -315,7 +315,7 @@ class RouterRef(BaseModel):
 class ExpertDetail(BaseModel):
     id: int = Field(description="Expert id.", examples=[4])
     layers: list[ExpertLayer] = Field(description="The expert's blob in every layer.")
-    lineage: Lineage
+    lineage: Lineage = Field(description="Which job, datasets and trunks made it.")
     candidate_of: list[RouterRef] = Field(description="Router versions that may select it.")
     selected_by: list[RouterRef] = Field(description="Router versions that do select it (frequency > 0).")
 
@@ -337,7 +337,7 @@ class JobOut(BaseModel):
     status: Literal["queued", "running", "succeeded", "failed", "cancelled"] = Field(
         description="Status.", examples=["running"]
     )
-    progress: JobProgress
+    progress: JobProgress = Field(description="The latest progress report (step, total_steps, loss, ...).")
     history: list[dict[str, Any]] = Field(
         description="Loss history: [{step, loss, samples_per_s}], for plots.",
         examples=[[{"step": 25, "loss": 0.9}]],

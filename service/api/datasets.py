@@ -7,9 +7,10 @@ import contextlib
 import os
 import tempfile
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Request
+from fastapi import Path as PathParam
 from python_multipart.multipart import MultipartParseError, MultipartParser, parse_options_header
 from starlette.concurrency import run_in_threadpool
 
@@ -17,7 +18,7 @@ from service.api import AUTH, responses
 from service.deps import Authorized, RegistryDep, SettingsDep
 from service.errors import ApiError
 from service.registry import DatasetInfo
-from service.schemas import DatasetOut
+from service.schemas import SHA_EXAMPLE, DatasetOut
 
 router = APIRouter(tags=["datasets"])
 MULTIPART_SLACK = 64 * 1024  # multipart headers and boundaries on top of the file itself
@@ -183,6 +184,9 @@ def list_datasets(registry: RegistryDep) -> list[DatasetOut]:
 
 
 @router.get("/datasets/{id}", summary="One dataset", response_model=DatasetOut, responses=responses(404, 422))
-def get_dataset(id: str, registry: RegistryDep) -> DatasetOut:
+def get_dataset(
+    id: Annotated[str, PathParam(max_length=128, description="Dataset id (sha256).", examples=[SHA_EXAMPLE])],
+    registry: RegistryDep,
+) -> DatasetOut:
     """A dataset's summary by id (sha256)."""
     return dataset_out(registry.get_dataset(id))

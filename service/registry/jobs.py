@@ -23,10 +23,26 @@ from service.registry.types import (
     InvalidInput,
     JobInfo,
     NotFound,
+    json_safe,
     storable,
 )
 
 HISTORY_MAX = 5000  # loss-history points kept per job; older points are thinned out beyond this
+INT_KEYS = ("step", "total_steps")
+FLOAT_KEYS = ("loss", "samples_per_s", "eta_s", "lr")
+
+
+def clean_progress(progress: dict[str, Any]) -> dict[str, Any]:
+    """The documented keys coerced to numbers (dropped when they are not); the rest JSON-safe."""
+    out = json_safe(dict(progress))
+    for key in INT_KEYS + FLOAT_KEYS:
+        if key not in out or out[key] is None:
+            continue
+        try:
+            out[key] = int(out[key]) if key in INT_KEYS else float(out[key])
+        except (TypeError, ValueError, OverflowError):
+            del out[key]
+    return json_safe(out)
 
 
 def job_info(j: Job) -> JobInfo:
@@ -78,7 +94,16 @@ class JobsMixin(RegistryBase):
 
         def insert() -> str:
             with self._write() as s:
-                s.add(Job(id=job_id, kind=kind, task=task, status="queued", params=params, lock_key=key))
+                s.add(
+                    Job(
+                        id=job_id,
+                        kind=kind,
+                        task=task,
+                        status="queued",
+                        params=json_safe(params),
+                        lock_key=key,
+                    )
+                )
             return job_id
 
         def holder() -> str | None:
@@ -153,8 +178,9 @@ class JobsMixin(RegistryBase):
         `cancel_requested`, so a worker learns of a cancel in the same round trip."""
         with self._write() as s:
             job = _get(s, job_id, lock=True)
+            progress = clean_progress(progress)
             job.progress = {**(job.progress or {}), **progress}
-            if "loss" in progress and "step" in progress:
+            if progress.get("loss") is not None and progress.get("step") is not None:
                 point = {k: progress[k] for k in ("step", "loss", "samples_per_s") if k in progress}
                 history = [*(job.history or []), point]
                 if len(history) > HISTORY_MAX:
@@ -194,7 +220,7 @@ class JobsMixin(RegistryBase):
 
 def _finish(job: Job, status: str, result: dict[str, Any] | None, error: str | None) -> None:
     job.status = status
-    job.result = result
+    job.result = json_safe(result)
     job.error = error
     job.lock_key = None
     job.finished_at = utcnow()

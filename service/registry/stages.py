@@ -43,6 +43,7 @@ from service.registry.types import (
     LibraryState,
     NotFound,
     StageRecord,
+    json_safe,
 )
 
 
@@ -367,8 +368,8 @@ class StagesMixin(RegistryBase):
                 trunk_sha=trunk_sha,
                 spec=spec.to_dict(),
                 candidates=candidates,
-                usage=rec.usage,
-                params=dict(rec.params),
+                usage=json_safe(rec.usage),
+                params=json_safe(dict(rec.params)),
                 stage=out.stage,
                 job_id=job_id,
                 dataset_sha=datasets.get(spec.name),
@@ -401,6 +402,7 @@ class StagesMixin(RegistryBase):
         episodes, trace). Idempotent by job id. Returns the stored evaluation."""
         from service.registry.views import evaluation_view
 
+        result = json_safe(result)
         episodes = result.get("episodes") or []
         n = int(result.get("n_episodes", len(episodes) if isinstance(episodes, list) else episodes))
         ci = result.get("ci95", result.get("ci")) or [0.0, 1.0]
@@ -417,7 +419,7 @@ class StagesMixin(RegistryBase):
                         task=task,
                         version=version,
                         episodes=n,
-                        success_rate=float(result.get("success_rate", 0.0)),
+                        success_rate=float(result.get("success_rate") or 0.0),
                         ci_low=float(ci[0]),
                         ci_high=float(ci[1]),
                         results=episodes if isinstance(episodes, list) else [],

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from datetime import datetime
 from typing import Any
@@ -47,6 +48,20 @@ class NotFound(RegistryError):
     """An unknown task, version, dataset, job or expert."""
 
     status = 404
+
+
+def json_safe(value: Any) -> Any:
+    """JSON the databases accept: NaN and inf become None (JSON has neither; PostgreSQL refuses them),
+    tuples become lists, numpy-like scalars become Python numbers."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {str(k): json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    if hasattr(value, "item") and callable(value.item):  # numpy / torch scalars
+        return json_safe(value.item())
+    return value
 
 
 def storable(key: str) -> bool:

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
+import json
 import math
 from typing import Any
 
-import pytest
 import torch
 from fastapi.testclient import TestClient
 
@@ -66,53 +66,47 @@ def _bad(obs: dict[str, Any], key: str, value: Any) -> dict[str, Any]:
     return out
 
 
-@pytest.mark.parametrize(
-    ("mutate", "field", "match"),
-    [
-        (lambda o: {k: v for k, v in o.items() if k != "robot0_eef_pos"}, "obs.robot0_eef_pos", "missing"),
-        (lambda o: _bad(o, "object", [[0.0] * 5] * 2), "obs.object", "6 numbers"),
-        (lambda o: _bad(o, "object", [[0.0] * 6] * 3), "obs.object", "last 2 frames"),
-        (lambda o: _bad(o, "object", [[0.0] * 6, [0.0] * 5]), "obs.object", "ragged"),
-        (lambda o: _bad(o, "object", [["a"] * 6] * 2), "obs.object", "non-numeric"),
-        (lambda o: _bad(o, "object", 3.0), "obs.object", "shape"),
-        (lambda o: _bad(o, "object", [[[0.0] * 6] * 2]), "obs.object", "shape"),
-        (lambda o: _bad(o, "object", [[math.nan] * 6] * 2), "obs.object", "NaN or inf"),
-        (lambda o: _bad(o, "object", [[math.inf] * 6] * 2), "obs.object", "NaN or inf"),
-        (lambda o: _bad(o, "object", [[1e300] * 6] * 2), "obs.object", "too large"),
-    ],
-)
-def test_bad_observations_are_422_naming_the_field(
-    populated: Registry, client: TestClient, mutate: Any, field: str, match: str
-) -> None:
-    obs = mutate(history(client, "a"))
-    import json
-
-    r = client.post(
-        "/policy/a/act",
-        content=json.dumps({"obs": obs, "seed": 0}),  # the stdlib writes NaN and Infinity literals
-        headers={"content-type": "application/json"},
-    )
-    assert r.status_code == 422, r.text
-    assert r.json()["field"] == field
-    assert match in r.json()["detail"]
+BAD_OBSERVATIONS = [
+    (lambda o: {k: v for k, v in o.items() if k != "robot0_eef_pos"}, "obs.robot0_eef_pos", "missing"),
+    (lambda o: _bad(o, "object", [[0.0] * 5] * 2), "obs.object", "6 numbers"),
+    (lambda o: _bad(o, "object", [[0.0] * 6] * 3), "obs.object", "last 2 frames"),
+    (lambda o: _bad(o, "object", [[0.0] * 6, [0.0] * 5]), "obs.object", "ragged"),
+    (lambda o: _bad(o, "object", [["a"] * 6] * 2), "obs.object", "non-numeric"),
+    (lambda o: _bad(o, "object", 3.0), "obs.object", "shape"),
+    (lambda o: _bad(o, "object", [[[0.0] * 6] * 2]), "obs.object", "shape"),
+    (lambda o: _bad(o, "object", [[math.nan] * 6] * 2), "obs.object", "NaN or inf"),
+    (lambda o: _bad(o, "object", [[math.inf] * 6] * 2), "obs.object", "NaN or inf"),
+    (lambda o: _bad(o, "object", [[1e300] * 6] * 2), "obs.object", "too large"),
+]
 
 
-@pytest.mark.parametrize(
-    ("body", "field"),
-    [
-        ({}, "obs"),
-        ({"obs": []}, "obs"),
-        ({"obs": {}, "seed": -1}, "seed"),
-        ({"obs": {}, "seed": "abc"}, "seed"),
-        ({"obs": {}, "seed": 2**64}, "seed"),
-    ],
-)
-def test_bad_bodies_are_422(
-    populated: Registry, client: TestClient, body: dict[str, Any], field: str
-) -> None:
-    r = client.post("/policy/a/act", json=body)
-    assert r.status_code == 422, r.text
-    assert r.json()["field"] == field
+def test_bad_observations_are_422_naming_the_field(populated: Registry, client: TestClient) -> None:
+    for i, (mutate, field, match) in enumerate(BAD_OBSERVATIONS):
+        obs = mutate(history(client, "a"))
+        r = client.post(
+            "/policy/a/act",
+            content=json.dumps({"obs": obs, "seed": 0}),  # the stdlib writes NaN and Infinity literals
+            headers={"content-type": "application/json"},
+        )
+        assert r.status_code == 422, (i, r.text)
+        assert r.json()["field"] == field, (i, r.text)
+        assert match in r.json()["detail"], (i, r.text)
+
+
+BAD_BODIES = [
+    ({}, "obs"),
+    ({"obs": []}, "obs"),
+    ({"obs": {}, "seed": -1}, "seed"),
+    ({"obs": {}, "seed": "abc"}, "seed"),
+    ({"obs": {}, "seed": 2**64}, "seed"),
+]
+
+
+def test_bad_bodies_are_422(populated: Registry, client: TestClient) -> None:
+    for body, field in BAD_BODIES:
+        r = client.post("/policy/a/act", json=body)
+        assert r.status_code == 422, (body, r.text)
+        assert r.json()["field"] == field, (body, r.text)
 
 
 def test_not_json_and_unknown_task(populated: Registry, client: TestClient) -> None:

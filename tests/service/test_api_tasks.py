@@ -8,7 +8,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pytest
 from fastapi.testclient import TestClient
 
 import sdp
@@ -136,27 +135,27 @@ def test_learn_on_a_populated_registry(populated: Registry, client: TestClient, 
     assert [m["task"] for m in broker_messages(settings)] == ["sdp.learn", "sdp.learn"]
 
 
-@pytest.mark.parametrize(
-    ("body", "status", "field"),
-    [
-        ({"dataset": "f" * 64}, 404, "dataset"),
-        ({"dataset": "SHA", "obs_keys": ["object", "nope"]}, 422, "obs_keys.1"),
-        ({"dataset": "SHA", "obs_keys": ["object", "object-state"]}, 422, "obs_keys.1"),
-        ({"dataset": "SHA", "obs_keys": []}, 422, "obs_keys"),
-        ({"dataset": "SHA", "steps": 0}, 422, "steps"),
-        ({"dataset": "SHA", "steps": 10**9}, 422, "steps"),
-        ({"dataset": "SHA", "mode": "sideways"}, 422, "mode"),
-        ({"dataset": "SHA", "evaluate_episodes": -1}, 422, "evaluate_episodes"),
-        ({"dataset": "SHA", "stpes": 10}, 422, "stpes"),
-        ({}, 422, "dataset"),
-    ],
-)
-def test_learn_validation(client: TestClient, body: dict[str, Any], status: int, field: str) -> None:
+LEARN_ERRORS = [
+    ({"dataset": "f" * 64}, 404, "dataset"),
+    ({"dataset": "SHA", "obs_keys": ["object", "nope"]}, 422, "obs_keys.1"),
+    ({"dataset": "SHA", "obs_keys": ["object", "object-state"]}, 422, "obs_keys.1"),
+    ({"dataset": "SHA", "obs_keys": []}, 422, "obs_keys"),
+    ({"dataset": "SHA", "steps": 0}, 422, "steps"),
+    ({"dataset": "SHA", "steps": 10**9}, 422, "steps"),
+    ({"dataset": "SHA", "mode": "sideways"}, 422, "mode"),
+    ({"dataset": "SHA", "evaluate_episodes": -1}, 422, "evaluate_episodes"),
+    ({"dataset": "SHA", "stpes": 10}, 422, "stpes"),
+    ({}, 422, "dataset"),
+]
+
+
+def test_learn_validation(client: TestClient) -> None:
     sha = upload(client, demos_hdf5(0)).json()["id"]
-    body = {k: (sha if v == "SHA" else v) for k, v in body.items()}
-    r = client.post("/tasks/lift/learn", json=body)
-    assert r.status_code == status, r.text
-    assert r.json()["field"] == field
+    for body, status, field in LEARN_ERRORS:
+        body = {k: (sha if v == "SHA" else v) for k, v in body.items()}
+        r = client.post("/tasks/lift/learn", json=body)
+        assert r.status_code == status, (body, r.text)
+        assert r.json()["field"] == field, (body, r.text)
     assert client.get("/jobs").json() == []
 
 
@@ -275,28 +274,27 @@ def test_jobs_list_get_cancel(populated: Registry, client: TestClient) -> None:
     assert client.get("/jobs?status=weird").status_code == 422
 
 
-@pytest.mark.parametrize(
-    ("method", "path", "kw"),
-    [
-        ("get", "/tasks/a%00b", {}),
-        ("get", "/tasks/a%00/usage", {}),
-        ("get", "/tasks/a%00/export", {}),
-        ("get", "/datasets/a%00", {}),
-        ("get", "/jobs/a%00", {}),
-        ("get", "/jobs?task=a%00", {}),
-        ("post", "/jobs/a%00/cancel", {}),
-        ("put", "/tasks/a%00/alias", {"json": {"version": 1}}),
-        ("post", "/tasks/a%00/evaluate", {"json": {}}),
-        ("post", "/policy/a%00/act", {"json": {"obs": {}}}),
-        ("post", "/tasks/a/learn", {"json": {"dataset": "a\x00"}}),
-        ("post", "/tasks/a%00/learn", {"json": {"dataset": "a"}}),
-    ],
-)
-def test_nul_characters_are_never_a_server_error(
-    populated: Registry, client: TestClient, method: str, path: str, kw: dict
-) -> None:
-    r = getattr(client, method)(path, **kw)
-    assert 400 <= r.status_code < 500 or r.json() == [], r.text  # a list filter simply matches nothing
+NUL_REQUESTS = [
+    ("get", "/tasks/a%00b", {}),
+    ("get", "/tasks/a%00/usage", {}),
+    ("get", "/tasks/a%00/export", {}),
+    ("get", "/datasets/a%00", {}),
+    ("get", "/jobs/a%00", {}),
+    ("get", "/jobs?task=a%00", {}),
+    ("post", "/jobs/a%00/cancel", {}),
+    ("put", "/tasks/a%00/alias", {"json": {"version": 1}}),
+    ("post", "/tasks/a%00/evaluate", {"json": {}}),
+    ("post", "/policy/a%00/act", {"json": {"obs": {}}}),
+    ("post", "/tasks/a/learn", {"json": {"dataset": "a\x00"}}),
+    ("post", "/tasks/a%00/learn", {"json": {"dataset": "a"}}),
+]
+
+
+def test_nul_characters_are_never_a_server_error(populated: Registry, client: TestClient) -> None:
+    """PostgreSQL text cannot hold NUL: such a key is simply unknown, on both backends."""
+    for method, path, kw in NUL_REQUESTS:
+        r = getattr(client, method)(path, **kw)
+        assert 400 <= r.status_code < 500 or r.json() == [], (path, r.text)  # a list filter matches nothing
 
 
 def test_nul_in_a_learn_body_is_not_a_server_error(populated: Registry, client: TestClient) -> None:

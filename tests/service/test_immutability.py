@@ -34,17 +34,17 @@ def test_orm_updates_and_deletes_are_refused(populated: Registry, model: type) -
         s.rollback()
 
 
-@pytest.mark.parametrize("model", IMMUTABLE)
-def test_bulk_orm_statements_are_refused(populated: Registry, model: type) -> None:
-    with populated.session_factory() as s:
-        with pytest.raises(ImmutableRowError):
-            s.execute(
-                update(model).values(created_at=None) if hasattr(model, "created_at") else update(model)
-            )
-        s.rollback()
-        with pytest.raises(ImmutableRowError):
-            s.execute(delete(model))
-        s.rollback()
+def test_bulk_orm_statements_are_refused(populated: Registry) -> None:
+    for model in IMMUTABLE:
+        with populated.session_factory() as s:
+            with pytest.raises(ImmutableRowError):
+                s.execute(
+                    update(model).values(created_at=None) if hasattr(model, "created_at") else update(model)
+                )
+            s.rollback()
+            with pytest.raises(ImmutableRowError):
+                s.execute(delete(model))
+            s.rollback()
 
 
 def test_nothing_in_service_writes_update_or_delete_on_artifact_tables() -> None:

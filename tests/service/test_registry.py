@@ -240,3 +240,16 @@ def test_evaluations_are_stored_with_the_version(populated: Registry) -> None:
     assert populated.task_detail("a")["evaluations"][0]["job_id"] == job
     with pytest.raises(NotFound):
         populated.add_evaluation("other", "a", 7, result)
+
+
+def test_progress_and_results_are_json_safe(registry: Registry) -> None:
+    job = registry.create_job("evaluate", "a", {"eta": float("inf")})
+    registry.mark_running(job)
+    registry.update_progress(
+        job, {"step": 2.0, "total_steps": "10", "loss": float("nan"), "eta_s": "soon", "phase": "x"}
+    )
+    info = registry.get_job(job)
+    assert info.progress == {"step": 2, "total_steps": 10, "loss": None, "phase": "x"}
+    assert info.history == [] and info.params == {"eta": None}
+    registry.finish_job(job, "succeeded", result={"mean_steps": float("nan"), "ci95": (0.0, 1.0)})
+    assert registry.get_job(job).result == {"mean_steps": None, "ci95": [0.0, 1.0]}

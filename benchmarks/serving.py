@@ -1,0 +1,265 @@
+"""Serving benchmark: `POST /policy/{task}/act` over real HTTP against uvicorn subprocesses.
+
+    .venv/bin/python benchmarks/serving.py [--requests 60] [--clients 16] [--tasks 16] [--repeats 3]
+
+Three ratios, all measured in this one run (the machine is shared and noisy, so the conditions are
+interleaved round by round and each ratio uses the median over rounds):
+
+- overhead: /act p50 at batch 1 / in-process `predict_action` p50 (goal <= 1.3)
+- throughput: requests/s with `--clients` concurrent clients / requests/s one at a time (goal >= 2.5)
+- isolation: /act p50 of the first task with `--tasks` tasks registered (and all of them cached) /
+  with only that task registered (goal <= 1.05)
+
+Two servers run side by side on 127.0.0.1: one on a registry holding only task t0, one on a registry
+where t1..t{N-1} were added as continual stages (the expert pool grows by 4 per layer each time).
+Policies are the default ModelConfig, trained for 2 steps (latency does not depend on the weights).
+Prints a Markdown table and writes benchmarks/results/serving.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import httpx  # noqa: E402
+import torch  # noqa: E402
+
+from sdp.artifacts import export_stage  # noqa: E402
+from sdp.config import ModelConfig, TaskSpec, TrainConfig  # noqa: E402
+from sdp.data.dataset import WindowDataset  # noqa: E402
+from sdp.data.synthetic import OBS_DIMS, synthetic_demos  # noqa: E402
+from sdp.normalizer import Normalizer  # noqa: E402
+from sdp.stages import Stage, add_task  # noqa: E402
+from sdp.train import train  # noqa: E402
+from sdp.usage import compute_usage  # noqa: E402
+from service.db import upgrade  # noqa: E402
+from service.registry import Registry  # noqa: E402
+
+OUT = ROOT / "benchmarks" / "results" / "serving.json"
+TRAIN = TrainConfig(steps=2, batch_size=16, warmup_steps=1, progress_every=1, bf16=False)
+
+
+def build(reg: Registry, job: str, task: str, kind: int) -> Any:
+    """A stage trained for 2 steps on synthetic demos, as a worker would build it."""
+    policy, lib = reg.build_policy_for_stage(task, "auto", ModelConfig())
+    spec = TaskSpec(task, dict(OBS_DIMS))
+    ds = WindowDataset(synthetic_demos(kind, 4, 30).episodes, spec, policy.cfg)
+    norm = Normalizer.fit(*ds.frames())
+    n_new = {"base": policy.cfg.n_experts, "continual": policy.cfg.n_new_experts}[lib.mode]
+    ids = reg.allocate_expert_ids(job, n_new)
+    add_task(policy, spec, Stage(lib.mode), {task: norm}, new_expert_ids=ids, seed=kind)
+    train(policy, {task: ds}, TRAIN)
+    compute_usage(policy, task, ds, n_windows=64)
+    return export_stage(policy, lib.mode, [task], ids), lib.parent_trunk
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def start_server(url: str, data_dir: Path, threads: int) -> tuple[subprocess.Popen, str]:
+    port = free_port()
+    env = {
+        **os.environ,
+        "PYTHONPATH": str(ROOT),
+        "SDP_DATABASE_URL": url,
+        "SDP_DATA_DIR": str(data_dir),
+        "SDP_TORCH_THREADS": str(threads),
+        "SDP_POLICY_CACHE_SIZE": "32",
+    }
+    cmd = [sys.executable, "-m", "uvicorn", "--factory", "service.app:create_app", "--host", "127.0.0.1"]
+    cmd += ["--port", str(port), "--log-level", "warning", "--no-access-log"]
+    proc = subprocess.Popen(cmd, env=env, cwd=ROOT)
+    base = f"http://127.0.0.1:{port}"
+    deadline = time.time() + 60
+    while time.time() < deadline:
+        try:
+            if httpx.get(f"{base}/healthz", timeout=1).status_code == 200:
+                return proc, base
+        except httpx.HTTPError:
+            time.sleep(0.2)
+    proc.kill()
+    raise RuntimeError(f"server on {base} did not start")
+
+
+def obs_body(i: int) -> dict[str, Any]:
+    g = torch.Generator().manual_seed(i)
+    return {"obs": {k: torch.rand(2, d, generator=g).tolist() for k, d in OBS_DIMS.items()}, "seed": i}
+
+
+def latencies(client: httpx.Client, policy: Any, bases: dict[str, str], n: int) -> dict[str, float]:
+    """p50 of in-process predict and of /act on each server, the samples interleaved one by one so
+    that load from other tenants of the machine hits every condition alike."""
+    times: dict[str, list[float]] = {"inproc": [], **{k: [] for k in bases}}
+    for i in range(n):
+        body = obs_body(i)
+        obs = {k: torch.tensor(v)[None] for k, v in body["obs"].items()}
+        t0 = time.perf_counter()
+        policy.predict_action(obs, "t0", generator=torch.Generator().manual_seed(i))
+        times["inproc"].append(time.perf_counter() - t0)
+        for name, base in bases.items():
+            t0 = time.perf_counter()
+            r = client.post(f"{base}/policy/t0/act", json=body)
+            times[name].append(time.perf_counter() - t0)
+            r.raise_for_status()
+    return {k: statistics.median(v) for k, v in times.items()}
+
+
+def throughput(base: str, task: str, n: int, clients: int) -> float:
+    """Requests per second for n requests spread over `clients` threads (1: one at a time)."""
+    per = n // clients
+    errors: list[BaseException] = []
+    barrier = threading.Barrier(clients + 1)
+
+    def run(k: int) -> None:
+        with httpx.Client(timeout=60) as c:
+            c.get(f"{base}/healthz")  # connect before the clock starts
+            barrier.wait()
+            try:
+                for i in range(per):
+                    c.post(f"{base}/policy/{task}/act", json=obs_body(k * per + i)).raise_for_status()
+            except BaseException as e:  # noqa: BLE001
+                errors.append(e)
+
+    threads = [threading.Thread(target=run, args=(k,)) for k in range(clients)]
+    for t in threads:
+        t.start()
+    barrier.wait()
+    t0 = time.perf_counter()
+    for t in threads:
+        t.join()
+    wall = time.perf_counter() - t0
+    if errors:
+        raise errors[0]
+    return per * clients / wall
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--requests", type=int, default=40, help="latency samples per condition and round")
+    ap.add_argument("--throughput-requests", type=int, default=96, help="requests per throughput measurement")
+    ap.add_argument("--clients", type=int, default=16, help="concurrent clients for the throughput ratio")
+    ap.add_argument("--tasks", type=int, default=16, help="tasks in the larger registry")
+    ap.add_argument("--repeats", type=int, default=3, help="interleaved rounds")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (server and in-process)")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+
+    tmp = Path(tempfile.mkdtemp(prefix="sdp-bench-serving-"))
+    url1, url_n = f"sqlite:///{tmp / 'one.db'}", f"sqlite:///{tmp / 'many.db'}"
+    for url in (url1, url_n):
+        upgrade(url)
+    reg1, reg_n = Registry.from_url(url1), Registry.from_url(url_n)
+    train_s = register_s = 0.0
+    for i in range(args.tasks):
+        t0 = time.perf_counter()
+        outputs, parent = build(reg_n, f"job-t{i}", f"t{i}", i)
+        t1 = time.perf_counter()
+        for reg in (reg1, reg_n) if i == 0 else (reg_n,):
+            reg.register_stage(f"job-t{i}", outputs, {}, parent)
+        train_s, register_s = train_s + t1 - t0, register_s + time.perf_counter() - t1
+    pool = len(reg_n.list_experts(layer=0))
+    print(
+        f"registries: 1 task / {args.tasks} tasks, {pool} experts per layer "
+        f"(stages built in {train_s:.1f} s, registered with golden checks in {register_s:.1f} s)"
+    )
+
+    servers = [start_server(url1, tmp / "d1", args.threads), start_server(url_n, tmp / "dn", args.threads)]
+    (_, base1), (_, base_n) = servers
+    rounds: list[dict[str, float]] = []
+    try:
+        with httpx.Client(timeout=60) as c:
+            for i in range(args.tasks):  # every task of the large registry assembled and cached
+                c.post(f"{base_n}/policy/t{i}/act", json=obs_body(0)).raise_for_status()
+            for _ in range(10):
+                c.post(f"{base1}/policy/t0/act", json=obs_body(0)).raise_for_status()
+                c.post(f"{base_n}/policy/t0/act", json=obs_body(0)).raise_for_status()
+            policy, _ = reg1.task_policy("t0")
+            latencies(c, policy, {"one": base1, "many": base_n}, 5)
+            for r in range(args.repeats):
+                lat = latencies(c, policy, {"one": base1, "many": base_n}, args.requests)
+                serial = throughput(base1, "t0", args.throughput_requests, 1)
+                concurrent = throughput(base1, "t0", args.throughput_requests, args.clients)
+                row = {
+                    "inproc_p50_s": lat["inproc"],
+                    "http_p50_s": lat["one"],
+                    "http_p50_many_tasks_s": lat["many"],
+                    "serial_rps": serial,
+                    "concurrent_rps": concurrent,
+                }
+                rounds.append(row)
+                print(f"round {r + 1}: " + ", ".join(f"{k}={v:.4g}" for k, v in row.items()))
+            metrics = c.get(f"{base1}/metrics").text
+    finally:
+        for proc, _ in servers:
+            proc.terminate()
+            proc.wait(timeout=30)
+        reg1.dispose()
+        reg_n.dispose()
+
+    med = {k: statistics.median(r[k] for r in rounds) for k in rounds[0]}
+    ratios = {
+        "http_over_inproc_p50": med["http_p50_s"] / med["inproc_p50_s"],
+        "concurrent_over_serial_throughput": med["concurrent_rps"] / med["serial_rps"],
+        "many_tasks_over_one_task_p50": med["http_p50_many_tasks_s"] / med["http_p50_s"],
+    }
+    goals = {
+        "http_over_inproc_p50": ("<=", 1.3),
+        "concurrent_over_serial_throughput": (">=", 2.5),
+        "many_tasks_over_one_task_p50": ("<=", 1.05),
+    }
+    batch_counts = [line for line in metrics.splitlines() if line.startswith("sdp_batch_size_bucket")]
+    rows = [
+        (
+            "/act p50 / in-process predict p50 (batch 1)",
+            "http_over_inproc_p50",
+            f"{med['http_p50_s'] * 1e3:.2f} ms / {med['inproc_p50_s'] * 1e3:.2f} ms",
+        ),
+        (
+            f"throughput, {args.clients} clients / serial",
+            "concurrent_over_serial_throughput",
+            f"{med['concurrent_rps']:.1f} / {med['serial_rps']:.1f} req/s",
+        ),
+        (
+            f"/act p50, {args.tasks} tasks / 1 task",
+            "many_tasks_over_one_task_p50",
+            f"{med['http_p50_many_tasks_s'] * 1e3:.2f} ms / {med['http_p50_s'] * 1e3:.2f} ms",
+        ),
+    ]
+    print("\n| measure | ratio | goal | values (median of rounds) |\n|---|---|---|---|")
+    for label, key, values in rows:
+        op, goal = goals[key]
+        ok = ratios[key] <= goal if op == "<=" else ratios[key] >= goal
+        print(f"| {label} | {ratios[key]:.3f} {'ok' if ok else 'MISSED'} | {op} {goal} | {values} |")
+    result = {
+        "ratios": ratios,
+        "goals": {k: f"{op} {g}" for k, (op, g) in goals.items()},
+        "medians": med,
+        "rounds": rounds,
+        "config": {**vars(args), "model": "ModelConfig() defaults", "experts_per_layer": pool},
+        "batch_size_buckets": batch_counts,
+        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch": torch.__version__},
+    }
+    OUT.parent.mkdir(parents=True, exist_ok=True)
+    OUT.write_text(json.dumps(result, indent=2))
+    print(f"\nwrote {OUT.relative_to(ROOT)}")
+
+
+if __name__ == "__main__":
+    main()
