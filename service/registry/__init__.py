@@ -47,6 +47,7 @@ their sha256: nothing is built from them.
 from __future__ import annotations
 
 from service.registry.datasets import DatasetsMixin
+from service.registry.evaluations import EvaluationsMixin
 from service.registry.jobs import JobsMixin
 from service.registry.stages import StagesMixin
 from service.registry.types import (
@@ -64,7 +65,7 @@ from service.registry.types import (
 from service.registry.views import ViewsMixin
 
 
-class Registry(JobsMixin, DatasetsMixin, StagesMixin, ViewsMixin):
+class Registry(JobsMixin, DatasetsMixin, StagesMixin, EvaluationsMixin, ViewsMixin):
     """See the module docstring. `Registry(session_factory)` with a sqlalchemy sessionmaker."""
 
 
