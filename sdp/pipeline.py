@@ -90,6 +90,9 @@ def run_stage(
     result = train(
         policy, train_sets, train_cfg, progress=progress, should_cancel=should_cancel, val_datasets=val_sets
     )
+    # Statistics, golden actions and artifacts are made on the CPU, where the registry re-checks the
+    # golden actions and where serving runs: GPU kernels would not reproduce them bit for bit.
+    policy.to("cpu")
     for name, ds in train_sets.items():
         compute_usage(policy, name, ds, seed=train_cfg.seed)
     outputs = export_stage(policy, stage.value, plan.tasks, plan.new_expert_ids)
