@@ -38,6 +38,14 @@ from sdp.sim.envs import episode_seed
 
 TASKS = ("lift", "can", "square", "stack")
 DEMO_SEED = {"lift": 0, "can": 1, "square": 2, "stack": 3}  # demos: episode_seed(DEMO_SEED[t], i)
+QUICK_MODEL = {
+    "n_layer": 2,
+    "n_emb": 64,
+    "n_head": 4,
+    "expert_hidden": 64,
+    "n_experts": 4,
+    "n_new_experts": 2,
+}
 EVAL_SEED = 100_000  # evaluations: episode_seed(EVAL_SEED, i) -- checked disjoint from the demos'
 
 
@@ -54,6 +62,7 @@ def parse() -> argparse.Namespace:
     )
     ap.add_argument("--multitask-steps", type=int, default=None, help="Table C steps (default 2 x --steps)")
     ap.add_argument("--eval-workers", type=int, default=2, help="processes per in-library evaluation")
+    ap.add_argument("--max-steps", type=int, default=None, help="episode step cap (default: each task's own)")
     return ap.parse_args()
 
 
@@ -61,7 +70,11 @@ class Harness:
     def __init__(self, a: argparse.Namespace):
         self.a = a
         if a.quick:
-            a.demos, a.episodes, a.steps = 8, 3, 20
+            a.demos, a.episodes, a.steps, a.eval_workers = 4, 2, 20, 1
+            a.max_steps = a.max_steps or 40
+        # quick: a tiny model, so that the smoke test checks the path, not the learning
+        self.model = QUICK_MODEL if a.quick else {}
+        self.svc_env = {"SDP_MODEL_CONFIG": json.dumps(self.model), "SDP_EVAL_WORKERS": str(a.eval_workers)}
         self.steps = {t: a.steps for t in TASKS}
         self.steps["square"] = a.square_steps or a.steps
         self.mt_steps = a.multitask_steps or 2 * a.steps
@@ -111,7 +124,7 @@ class Harness:
     ) -> None:
         """Stages (task, mode) on one registry; after stage i evaluate all tasks so far or only the new one."""
         svc_dir = self.work / "services" / lineage
-        with service_run.Service(svc_dir, env) as client:
+        with service_run.Service(svc_dir, {**self.svc_env, **(env or {})}) as client:
             for i, (task, mode) in enumerate(chain, 1):
                 data = self.demos(task)
                 self.state.once(
@@ -124,7 +137,9 @@ class Harness:
                 for t in targets:
                     self.state.once(
                         f"{prefix}/s{i}/eval/{t}",
-                        lambda t=t: service_run.evaluate(client, t, self.a.episodes, EVAL_SEED, None),
+                        lambda t=t: service_run.evaluate(
+                            client, t, self.a.episodes, EVAL_SEED, self.a.max_steps
+                        ),
                     )
                 if lineage == "sdp" and i == 1:
                     self.export(client, "lift", self.work / "bundles" / "sdp-s1-lift.zip")
@@ -191,7 +206,7 @@ class Harness:
             from sdp.policy import SparseDiffusionPolicy
 
             cls = TCDPolicy if row == "tcd" else SparseDiffusionPolicy
-            policy = cls(ModelConfig())
+            policy = cls(ModelConfig(**self.model))
             demos = {t: read_demos(self.demos(t), obs_keys=list(DEFAULT_OBS_KEYS)) for t in TASKS}
             out = inlib.train_stage(policy, "base", demos, self.mt_steps)
             snapshot.save(policy, folder)
@@ -202,7 +217,9 @@ class Harness:
             self.state.once(f"C/{row}/eval/{t}", lambda t=t: self.eval_inlib(folder, t))
 
     def eval_inlib(self, folder: Path, task: str) -> dict[str, Any]:
-        return inlib.evaluate_saved(folder, task, self.a.episodes, EVAL_SEED, None, self.a.eval_workers)
+        return inlib.evaluate_saved(
+            folder, task, self.a.episodes, EVAL_SEED, self.a.max_steps, self.a.eval_workers
+        )
 
     # -- run ---------------------------------------------------------------------------------------
     def run(self) -> None:
@@ -219,7 +236,7 @@ class Harness:
             self.fft_chain()
             self.render()
         if "B" in self.only:
-            with service_run.Service(self.work / "services" / "transfer") as client:
+            with service_run.Service(self.work / "services" / "transfer", self.svc_env) as client:
                 data = self.demos("stack")
                 self.state.once(
                     "B/transfer/train",
@@ -230,9 +247,11 @@ class Harness:
                 )
                 self.state.once(
                     "B/transfer/eval/stack",
-                    lambda: service_run.evaluate(client, "stack", self.a.episodes, EVAL_SEED, None),
+                    lambda: service_run.evaluate(
+                        client, "stack", self.a.episodes, EVAL_SEED, self.a.max_steps
+                    ),
                 )
-            with service_run.Service(self.work / "services" / "scratch") as client:
+            with service_run.Service(self.work / "services" / "scratch", self.svc_env) as client:
                 self.state.once(
                     "B/scratch/train",
                     lambda: (
@@ -242,11 +261,13 @@ class Harness:
                 )
                 self.state.once(
                     "B/scratch/eval/stack",
-                    lambda: service_run.evaluate(client, "stack", self.a.episodes, EVAL_SEED, None),
+                    lambda: service_run.evaluate(
+                        client, "stack", self.a.episodes, EVAL_SEED, self.a.max_steps
+                    ),
                 )
             self.render()
         if "ablation" in self.only:
-            env = {"SDP_MODEL_CONFIG": json.dumps({"mi_weight": 0.0})}
+            env = {"SDP_MODEL_CONFIG": json.dumps({**self.model, "mi_weight": 0.0})}
             chain = [("lift", "auto"), ("can", "continual"), ("square", "continual")]
             self.service_chain("nomi", "ablation/nomi", chain, "new", env=env)
             self.render()

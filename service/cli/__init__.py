@@ -19,6 +19,7 @@ def _register() -> None:
     # Imported here so that `sdp --help` stays fast and each module stays independent.
     from service.cli import client_cmds, db, demos, serve, task_cmds, worker  # noqa: F401
 
+
 def main() -> None:
     _register()
     app()
