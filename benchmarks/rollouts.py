@@ -102,15 +102,15 @@ def main() -> None:
     same = all(r["signature"] == runs[0]["signature"] for r in runs)
     print(f"task {args.task}, {args.episodes} episodes, {os.cpu_count()} CPUs, best of {args.repeats}")
     print()
-    print(
-        "| workers | episodes | successes | env steps | wall time (s) | rollouts/s | steps/s | CPU steal (s) |"
-    )
+    head = "| workers | episodes | env steps | wall time (s) | rollouts/s | steps/s | others' CPU (s) | steal (s) |"
+    print(head)
     print("|---|---|---|---|---|---|---|---|")
     for r in (base, par):
+        others = "n/a" if r["others_cpu_s"] is None else f"{r['others_cpu_s']:.1f}"
         steal = "n/a" if r["steal_s"] is None else f"{r['steal_s']:.1f}"
         print(
-            f"| {r['workers']} | {r['episodes']} | {r['successes']} | {r['steps']} | {r['wall_time_s']:.1f} "
-            f"| {r['rollouts_per_s']:.3f} | {r['steps_per_s']:.0f} | {steal} |"
+            f"| {r['workers']} | {r['episodes']} | {r['steps']} | {r['wall_time_s']:.1f} "
+            f"| {r['rollouts_per_s']:.3f} | {r['steps_per_s']:.0f} | {others} | {steal} |"
         )
     print()
     print(f"speed-up {args.workers} vs 1 workers: {ratio:.2f}x (identical episodes in every run: {same})")
