@@ -60,14 +60,26 @@ TASKS: dict[str, TaskSpec] = {
 }
 
 
+OTHER_ENV_MAX_STEPS = 500  # cap for robosuite envs that have no short name here
+
+
 def task_spec(task: str) -> TaskSpec:
-    """The TaskSpec of a short task name, or the TaskSpec whose env_name is `task`."""
+    """The TaskSpec of a short task name, or of a robosuite env name (e.g. "PickPlaceCan", "Door").
+
+    Single-arm robosuite envs without a short name get a TaskSpec named after the env, with a
+    step cap of OTHER_ENV_MAX_STEPS; they have no scripted demonstrator.
+    """
     if task in TASKS:
         return TASKS[task]
     for spec in TASKS.values():
         if spec.env_name == task:
             return spec
-    raise ValueError(f"unknown task {task!r}: expected one of {sorted(TASKS)}")
+    if task[:1].isupper():  # only then is it worth importing robosuite to look it up
+        from robosuite.environments.base import REGISTERED_ENVS
+
+        if task in REGISTERED_ENVS and not task.startswith("TwoArm"):
+            return TaskSpec(task, task, OTHER_ENV_MAX_STEPS, f"robosuite {task}")
+    raise ValueError(f"unknown task {task!r}: expected one of {sorted(TASKS)} or a robosuite env name")
 
 
 def controller_config() -> dict[str, Any]:
@@ -169,8 +181,8 @@ class SimEnv:
         self.env_args = env_args  # JSON-able; make_env_from_args(env_args) rebuilds it
         self.env_name: str = env_args["env_name"]
         spec = next((s for s in TASKS.values() if s.env_name == self.env_name), None)
-        self.task: str | None = spec.name if spec else None
-        self.max_steps: int = spec.max_steps if spec else 500
+        self.task: str | None = spec.name if spec else None  # short name, None for other envs
+        self.max_steps: int = spec.max_steps if spec else OTHER_ENV_MAX_STEPS
         self.action_dim: int = int(env.action_dim)
         self.t = 0  # steps since the last reset
 

@@ -33,6 +33,10 @@ def test_task_names_map_to_robosuite_envs():
     assert [TASKS[t].max_steps for t in ("lift", "can", "square", "stack")] == [200, 400, 500, 400]
     with pytest.raises(ValueError, match="unknown task"):
         task_spec("juggle")
+    door = task_spec("Door")  # any single-arm robosuite env works by its own name
+    assert door.env_name == "Door" and door.max_steps > 0
+    with pytest.raises(ValueError, match="unknown task"):
+        task_spec("TwoArmLift")
 
 
 def test_env_args_are_json_and_rebuild_the_env():
