@@ -31,6 +31,7 @@ class JobQueue:
 
     def __init__(self, settings: Settings):
         self.url, self.transport_options = broker_settings(settings)
+        self.queue = settings.queue  # the workers consume SDP_QUEUE too
         self._celery: Any = None
 
     @property
@@ -56,6 +57,7 @@ class JobQueue:
                 TASK_FOR_KIND[kind],
                 kwargs={"job_id": job_id},
                 task_id=job_id,
+                queue=self.queue,
                 retry=True,
                 retry_policy={
                     "max_retries": 2,

@@ -12,6 +12,7 @@
 | SDP_BATCH_MAX_SIZE       | 32                                         | most /act requests run as one batch         |
 | SDP_BATCH_MAX_WAIT_MS    | 0                                          | extra wait to fill a batch (0: continuous)  |
 | SDP_TORCH_THREADS        | (torch default)                            | intra-op threads for inference              |
+| SDP_QUEUE                | celery                                     | broker queue jobs are sent to (= workers')  |
 
 Nothing here runs at import time: the app factory, the CLI and the workers call `get_settings()`.
 """
@@ -51,6 +52,7 @@ class Settings(BaseSettings):
         default=0.0, ge=0, description="Wait this long for a batch to fill; 0 = continuous batching."
     )
     torch_threads: int | None = Field(default=None, ge=1, description="torch intra-op threads for inference.")
+    queue: str = Field(default="celery", min_length=1, description="Broker queue jobs are sent to.")
     max_train_steps: int = Field(
         default=1_000_000, ge=1, description="Upper bound on `steps` of a learn request."
     )
