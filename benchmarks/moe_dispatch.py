@@ -84,6 +84,30 @@ def matmul_peak(seconds: float = 1.0) -> float:
     return 2 * 512**3 * n / (time.perf_counter() - t0)
 
 
+def scheduler_step_us(n: int = 2000) -> dict[str, float]:
+    """Per-step cost of our stateless DDIM step vs diffusers' DDIMScheduler.step, at batch 1."""
+    from sdp.diffusion import NoiseSchedule
+
+    x, eps = torch.randn(1, 10, 7), torch.randn(1, 10, 7)
+    ours = NoiseSchedule(100)
+    out = {}
+    t0 = time.perf_counter()
+    for _ in range(n):
+        ours.ddim_step(eps, 50, x, 10)
+    out["ours_us"] = (time.perf_counter() - t0) / n * 1e6
+    try:
+        from diffusers import DDIMScheduler
+    except ImportError:
+        return out
+    ref = DDIMScheduler(num_train_timesteps=100, beta_schedule="squaredcos_cap_v2", clip_sample=True)
+    ref.set_timesteps(10)
+    t0 = time.perf_counter()
+    for _ in range(n):
+        ref.step(eps, 50, x)
+    out["diffusers_us"] = (time.perf_counter() - t0) / n * 1e6
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--rounds", type=int, default=15, help="interleaved rounds; each times every model")
@@ -140,6 +164,8 @@ def main() -> None:
     print()
     for k, v in ratios.items():
         print(f"{k}: {v:.3f}")
+    sched = scheduler_step_us()
+    print("DDIM step (batch 1): " + ", ".join(f"{k} {v:.1f}" for k, v in sched.items()))
     args.out.mkdir(parents=True, exist_ok=True)
     result = {
         "benchmark": "moe_dispatch",
@@ -151,6 +177,7 @@ def main() -> None:
         "chunk_mflop": flops / 1e6,
         "rows": rows,
         "ratios": ratios,
+        "ddim_step_us": sched,
         "goals": {"pool_max_spread": "<= 1.05", "sdp8_over_dense": "<= 1.15"},
     }
     (args.out / "moe_dispatch.json").write_text(json.dumps(result, indent=2))

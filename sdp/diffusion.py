@@ -3,8 +3,8 @@
 This reimplements the two formulas we need from diffusers' DDPMScheduler/DDIMScheduler
 (`squaredcos_cap_v2`, `set_alpha_to_one=True`, `steps_offset=0`, eta=0) instead of calling them:
 diffusers' schedulers keep `set_timesteps` state on the instance, so one instance cannot serve
-concurrent requests, and each `step` call cost about 60 us of Python overhead per denoising step in
-our measurement (benchmarks/moe_dispatch.py prints it). tests/sdp/test_diffusion.py checks that both
+concurrent requests, and each `step` call costs several times more Python overhead than the few
+tensor ops below (benchmarks/moe_dispatch.py prints both per-step costs). tests/sdp/test_diffusion.py checks that both
 agree with diffusers to 1e-6.
 """
 
