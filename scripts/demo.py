@@ -40,7 +40,9 @@ from service.cli.remote import check_finished, console, follow_job
 # (task, learn mode): lift on an empty registry is a base stage
 STAGES = [("lift", "auto"), ("can", "continual"), ("stack", "transfer")]
 STAGE_KIND = {"auto": "base", "continual": "continual", "transfer": "transfer"}
-FULL = {"demos": 100, "steps": None, "episodes": 20, "max_steps": None}
+# Sized for ~25 minutes on a 2-core CPU (measured: lift reached 100% of 30 episodes after 1000 steps
+# at batch 256; can 40% after 1500). `--steps N` sets every stage; `make tables` trains far longer.
+FULL = {"demos": 50, "steps": {"lift": 800, "can": 1500, "stack": 1000}, "episodes": 10, "max_steps": None}
 QUICK = {"demos": 6, "steps": 20, "episodes": 2, "max_steps": 40}
 QUICK_ENV = {
     "SDP_MODEL_CONFIG": json.dumps(
@@ -65,9 +67,13 @@ def parse_args() -> argparse.Namespace:
         "--quick", action="store_true", help="Smoke test: tiny model, 6 demos, 20 steps, 2 episodes."
     )
     p.add_argument("--stop", action="store_true", help="Stop the server a previous run left running.")
-    p.add_argument("--demos", type=int, help="Demonstration episodes per task (default: 100; quick: 6).")
-    p.add_argument("--steps", type=int, help="Training steps per stage (default: the worker's; quick: 20).")
-    p.add_argument("--episodes", type=int, help="Evaluation episodes per task (default: 20; quick: 2).")
+    p.add_argument("--demos", type=int, help="Demonstration episodes per task (default: 50; quick: 6).")
+    p.add_argument(
+        "--steps",
+        type=int,
+        help="Training steps of every stage (default: lift 800, can 1500, stack 1000; quick: 20).",
+    )
+    p.add_argument("--episodes", type=int, help="Evaluation episodes per task (default: 10; quick: 2).")
     return p.parse_args()
 
 
@@ -296,7 +302,8 @@ def main() -> int:
     try:
         with Client(url) as client:
             for i, (task, mode) in enumerate(STAGES):
-                learn(client, state, task, mode, datasets[task], cfg["steps"])
+                steps = cfg["steps"][task] if isinstance(cfg["steps"], dict) else cfg["steps"]
+                learn(client, state, task, mode, datasets[task], steps)
                 for old, _ in STAGES[: i + 1]:
                     evaluate(client, state, task, old, cfg["episodes"], cfg["max_steps"])
             report(client, state, url, data_dir)
