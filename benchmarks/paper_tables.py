@@ -51,7 +51,7 @@ EVAL_SEED = 100_000  # evaluations: episode_seed(EVAL_SEED, i) -- checked disjoi
 
 def parse() -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="tiny run: 8 demos, 20 steps, 3 episodes per cell")
+    ap.add_argument("--quick", action="store_true", help="smoke test: tiny model, 4 demos, 20 steps, 5 episodes of <=40 steps per cell")
     ap.add_argument("--out", type=Path, default=None, help="write everything here instead of into the repo")
     ap.add_argument("--only", default="A,B,C,ablation", help="comma-separated tables: A, B, C, ablation")
     ap.add_argument("--demos", type=int, default=150, help="scripted demos attempted per task")
@@ -70,7 +70,7 @@ class Harness:
     def __init__(self, a: argparse.Namespace):
         self.a = a
         if a.quick:
-            a.demos, a.episodes, a.steps, a.eval_workers = 4, 2, 20, 1
+            a.demos, a.episodes, a.steps, a.eval_workers = 4, 5, 20, 1
             a.max_steps = a.max_steps or 40
         # quick: a tiny model, so that the smoke test checks the path, not the learning
         self.model = QUICK_MODEL if a.quick else {}
