@@ -21,10 +21,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script 
 
 import argparse
 import json
+import multiprocessing
+import os
 import platform
 import shlex
 import sqlite3
 import time
+from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
 import torch
@@ -51,7 +54,11 @@ EVAL_SEED = 100_000  # evaluations: episode_seed(EVAL_SEED, i) -- checked disjoi
 
 def parse() -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="smoke test: tiny model, 4 demos, 20 steps, 5 episodes of <=40 steps per cell")
+    ap.add_argument(
+        "--quick",
+        action="store_true",
+        help="smoke test: tiny model, 4 demos, 20 steps, 5 episodes of <=40 steps per cell",
+    )
     ap.add_argument("--out", type=Path, default=None, help="write everything here instead of into the repo")
     ap.add_argument("--only", default="A,B,C,ablation", help="comma-separated tables: A, B, C, ablation")
     ap.add_argument("--demos", type=int, default=150, help="scripted demos attempted per task")
@@ -64,6 +71,16 @@ def parse() -> argparse.Namespace:
     ap.add_argument("--eval-workers", type=int, default=2, help="processes per in-library evaluation")
     ap.add_argument("--max-steps", type=int, default=None, help="episode step cap (default: each task's own)")
     return ap.parse_args()
+
+
+def make_demos(task: str, attempts: int, path: Path) -> dict[str, Any]:
+    """Scripted demos for `task` (fixed seeds, action noise and waypoint jitter), written to `path`."""
+    from sdp.sim.scripted import collect_demos
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    demos, stats = collect_demos(task, attempts, seed=DEMO_SEED[task], noise=0.05, jitter=0.5)
+    write_demos(path, demos)
+    return {"kept": stats.kept, "attempted": stats.attempted, "mean_length": stats.mean_length}
 
 
 class Harness:
@@ -98,19 +115,27 @@ class Harness:
     # -- data --------------------------------------------------------------------------------------
     def demos(self, task: str) -> Path:
         path = self.work / "data" / f"{task}.hdf5"
-
-        def make() -> dict[str, Any]:
-            from sdp.sim.scripted import collect_demos
-
-            path.parent.mkdir(parents=True, exist_ok=True)
-            demos, stats = collect_demos(task, self.a.demos, seed=DEMO_SEED[task], noise=0.05, jitter=0.5)
-            write_demos(path, demos)
-            return {"kept": stats.kept, "attempted": stats.attempted, "mean_length": stats.mean_length}
-
         if not path.exists():
             self.state.data["units"].pop(f"demos/{task}", None)
-        self.state.once(f"demos/{task}", make)
+        self.state.once(f"demos/{task}", lambda: make_demos(task, self.a.demos, path))
         return path
+
+    def all_demos(self) -> None:
+        """Every task's demo set; the missing ones are generated in parallel (one process per core)."""
+        missing = [t for t in TASKS if not (self.work / "data" / f"{t}.hdf5").exists()]
+        workers = min(len(missing), os.cpu_count() or 1, self.a.eval_workers)
+        if workers > 1:
+            with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+                t0 = {t: time.perf_counter() for t in missing}
+                futures = {
+                    t: pool.submit(make_demos, t, self.a.demos, self.work / "data" / f"{t}.hdf5")
+                    for t in missing
+                }
+                for t, fut in futures.items():
+                    out = fut.result()
+                    self.state.put(f"demos/{t}", {**out, "wall_s": round(time.perf_counter() - t0[t], 1)})
+        for t in TASKS:
+            self.demos(t)
 
     def check_seeds_disjoint(self) -> None:
         demo = {episode_seed(DEMO_SEED[t], i) for t in TASKS for i in range(self.a.demos)}
@@ -224,8 +249,7 @@ class Harness:
     # -- run ---------------------------------------------------------------------------------------
     def run(self) -> None:
         self.check_seeds_disjoint()
-        for t in TASKS:
-            self.demos(t)
+        self.all_demos()
         self.render()
         if "A" in self.only or "B" in self.only:
             self.service_chain(
