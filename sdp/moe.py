@@ -21,7 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from sdp.nn import addmm_rows
+from sdp.nn import addmm_rows, rows_matmul
 
 
 class ExpertBank(nn.Module):
@@ -93,7 +93,6 @@ class RoutingRecord:
 
 
 COUNTER = DispatchCounter()
-SMALL_DISPATCH_ROWS = 512  # inference with at most this many routed rows takes the low-overhead path
 
 
 class MoELayer(nn.Module):
@@ -172,7 +171,7 @@ class MoELayer(nn.Module):
         B, T, d = x.shape
         router = self.routers[task]
         xf = x.reshape(B * T, d)  # (N, d)
-        probs = addmm_rows(xf, router.weight).float().softmax(-1)  # (N, C)
+        probs = addmm_rows(x, router.weight).reshape(B * T, -1).float().softmax(-1)  # (N, C)
         gate, idx = probs.topk(self.top_k, dim=-1)  # (N, K)
         if self.renormalize:
             gate = gate / gate.sum(-1, keepdim=True)
@@ -199,33 +198,38 @@ class MoELayer(nn.Module):
         return hit[1]  # type: ignore[return-value]
 
     def _dispatch(self, xf: Tensor, idx: Tensor, gate: Tensor, task: str) -> Tensor:
-        if not torch.is_grad_enabled() and idx.numel() <= SMALL_DISPATCH_ROWS:
-            return self._dispatch_small(xf, idx, gate, task)
-        return self._dispatch_grouped(xf, idx, gate, task)
+        if torch.is_grad_enabled():
+            return self._dispatch_grouped(xf, idx, gate, task)
+        return self._dispatch_rows(xf, idx, gate, task)
 
-    def _dispatch_small(self, xf: Tensor, idx: Tensor, gate: Tensor, task: str) -> Tensor:
-        """Inference on few tokens (acting): one grouped matmul pair over the stacked candidates,
-        with every routed row computed twice so that no expert ever sees a single row (GEMV rounds
-        differently from GEMM). Per row this is the same arithmetic as _dispatch_grouped."""
+    def _dispatch_rows(self, xf: Tensor, idx: Tensor, gate: Tensor, task: str) -> Tensor:
+        """Inference: rows grouped by expert, each expert's rows through `rows_matmul`, so that a
+        row's result depends on that row only (see sdp/nn.py): a micro-batched request returns
+        exactly what it returns alone."""
         N, d = xf.shape
         K = idx.shape[1]
         w1, b1, w2, b2 = self._stacked(task)
         flat = idx.reshape(-1)  # (N*K,)
         order = flat.argsort(stable=True)
-        rows2 = flat.index_select(0, order).repeat_interleave(2)  # expert of each doubled row
-        offs = (torch.bincount(flat, minlength=w1.shape[0]).cumsum(0) * 2).to(torch.int32)
-        x2 = xf.index_select(0, (order // K).repeat_interleave(2))  # (2NK, d)
-        hdn = F.gelu(F.grouped_mm(x2, w1, offs=offs) + b1.index_select(0, rows2))  # (2NK, h)
-        out = (F.grouped_mm(hdn, w2, offs=offs) + b2.index_select(0, rows2))[::2]  # (NK, d), sorted
+        counts = torch.bincount(flat, minlength=w1.shape[0]).tolist()
+        rows = xf.index_select(0, order // K)  # (N*K, d), grouped by expert
+        outs, r0 = [], 0
+        for c, n in enumerate(counts):
+            if n == 0:
+                continue
+            hdn = F.gelu(rows_matmul(rows[r0 : r0 + n].unsqueeze(1), w1[c], b1[c]))  # (n, 1, h)
+            outs.append(rows_matmul(hdn, w2[c], b2[c]))  # (n, 1, d)
+            r0 += n
+        out = torch.cat(outs).view(N * K, d)  # sorted by expert
         COUNTER.tokens += N
         COUNTER.routed_rows += N * K
-        COUNTER.computed_rows += 2 * N * K
+        COUNTER.computed_rows += N * K
         y_rows = torch.empty_like(out).index_copy_(0, order, out)  # (token, k) order
         return (y_rows.view(N, K, d) * gate.unsqueeze(-1)).sum(1)  # (N, d)
 
     def _dispatch_grouped(self, xf: Tensor, idx: Tensor, gate: Tensor, task: str) -> Tensor:
         """Training and large batches: per bank, only the rows routed to its experts, singleton
-        groups padded to two rows (see _dispatch_small for why)."""
+        groups padded to two rows (a lone row would run as GEMV)."""
         N, d = xf.shape
         K = idx.shape[1]
         C = len(self.routers[task].candidates)

@@ -1,11 +1,13 @@
 """Small building blocks whose results do not depend on the batch they are computed in.
 
 Why: the server micro-batches concurrent `/act` requests and promises that a batched request returns
-exactly the bytes it would have returned alone. CPU BLAS picks a different kernel for a single row
-(GEMV) than for several rows (GEMM), and with a transposed (out, in) weight it also changes kernels
-for 2..5 rows. Measured on this machine (torch 2.13, MKL): with the weight stored (in, out) and
-contiguous, every M >= 2 gives bit-identical rows. So weights are stored (in, out) and a lone row is
-computed in a pair. Attention (SDPA), LayerNorm, softmax and top-k are per row already.
+exactly the bytes it would have returned alone. CPU BLAS picks its GEMM kernel by the number of rows
+M, and kernels round differently: on an Intel host every M >= 2 agreed, on an AMD EPYC host M = 2..3
+and M >= 4 were two classes, and a row's position inside the block mattered for narrow outputs. So
+nothing here relies on a BLAS kernel choice. Training (grad enabled) runs plain GEMMs, for speed. At
+inference each request (leading index) is one entry of a batched matmul (`torch.bmm` with the
+weight broadcast, no copy), and in the MoE each routed row is its own entry: an entry then meets the
+same kernel whatever else is in the batch. Attention (SDPA), LayerNorm, softmax and top-k work per row already.
 """
 
 from __future__ import annotations
@@ -15,14 +17,49 @@ import math
 import torch
 from torch import Tensor, nn
 
+ALIGN = 16  # floats (64 bytes): row strides are padded to this, see rows_matmul
+
+
+def _pad_last(t: Tensor, n: int) -> Tensor:
+    return t if t.shape[-1] == n else nn.functional.pad(t, (0, n - t.shape[-1]))
+
+
+def rows_matmul(x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:
+    """x (E, T, K) @ weight (K, N) + bias -> (E, T, N), each entry's result a function of that entry only.
+
+    One batched matmul of E (T, K) x (K, N) products, the weight broadcast as a view: every entry
+    meets the same kernel whatever E is. Strides are padded to ALIGN floats with zeros: with an
+    output row of 7 floats, MKL rounded an entry differently depending on the alignment of its
+    output, i.e. on its position in the batch.
+    """
+    E, T, K = x.shape
+    N = weight.shape[1]
+    Kp, Np = -(-K // ALIGN) * ALIGN, -(-N // ALIGN) * ALIGN
+    w = weight
+    if Kp != K:
+        x = nn.functional.pad(x, (0, Kp - K))
+        w = nn.functional.pad(w, (0, 0, 0, Kp - K))
+    w = _pad_last(w, Np).expand(E, Kp, Np)
+    if bias is None:
+        y = torch.bmm(x, w)
+    else:
+        y = torch.baddbmm(_pad_last(bias, Np).expand(E, T, Np), x, w)
+    return y if Np == N else y[..., :N]
+
 
 def addmm_rows(x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:
-    """x (M, K) @ weight (K, N) + bias, with each row's result independent of M."""
-    if x.shape[0] == 1:
-        return addmm_rows(torch.cat([x, x]), weight, bias)[:1]
-    if bias is None:
-        return x @ weight
-    return torch.addmm(bias, x, weight)
+    """x (B, ..., K) @ weight (K, N) + bias -> (B, ..., N).
+
+    Training (grad enabled): one GEMM over all rows. Inference: `rows_matmul` with one entry per
+    leading index (per request), so a request's result does not depend on the batch it is in.
+    """
+    K, N = weight.shape
+    if torch.is_grad_enabled():
+        flat = x.reshape(-1, K)
+        y = flat @ weight if bias is None else torch.addmm(bias, flat, weight)
+        return y.reshape(*x.shape[:-1], N)
+    entries = x.reshape(x.shape[0] if x.dim() > 1 else 1, -1, K)
+    return rows_matmul(entries, weight, bias).reshape(*x.shape[:-1], N)
 
 
 class Linear(nn.Module):
@@ -36,9 +73,7 @@ class Linear(nn.Module):
         nn.init.normal_(self.weight, std=0.02)
 
     def forward(self, x: Tensor) -> Tensor:
-        lead = x.shape[:-1]
-        y = addmm_rows(x.reshape(-1, self.in_features), self.weight, self.bias)
-        return y.reshape(*lead, self.out_features)
+        return addmm_rows(x, self.weight, self.bias)
 
     def extra_repr(self) -> str:
         return f"in={self.in_features}, out={self.out_features}, bias={self.bias is not None}"

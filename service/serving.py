@@ -9,7 +9,9 @@
 - Exactness: each request's diffusion noise is drawn from its own seed
   (`torch.Generator().manual_seed(seed)`), and every row of `predict_action` is independent of the
   batch it is computed in (sdp/nn.py), so a batched request returns exactly what it returns alone,
-  and exactly `predict_action(obs, task, generator=torch.Generator().manual_seed(seed))`.
+  and exactly `predict_action(obs, task, generator=torch.Generator().manual_seed(seed))`. This holds
+  at one intra-op thread (`SDP_TORCH_THREADS=1`, the default): MKL's multi-threaded batched matmul
+  splits work by batch size, which changed the rounding on a 2-core AMD EPYC host.
 - A corrupted artifact fails only the tasks that use it: nothing is cached for them, and every
   request for them gets a 500 naming the artifact.
 """
@@ -152,6 +154,10 @@ class Batcher:
             return False
 
     def _run(self) -> None:
+        # A new thread's OpenMP pool starts at its default size (the core count); torch resizes it to
+        # its own setting only at the thread's first parallel_for. A matmul before that would run with
+        # another thread count than every later one, and round differently: size it first.
+        torch.set_num_threads(torch.get_num_threads())
         while True:
             first = self._q.get()
             if first is None:

@@ -11,7 +11,7 @@
 | SDP_POLICY_CACHE_SIZE    | 16                                         | assembled policies kept (LRU)               |
 | SDP_BATCH_MAX_SIZE       | 32                                         | most /act requests run as one batch         |
 | SDP_BATCH_MAX_WAIT_MS    | 0                                          | extra wait to fill a batch (0: continuous)  |
-| SDP_TORCH_THREADS        | (torch default)                            | intra-op threads for inference              |
+| SDP_TORCH_THREADS        | 1                                          | intra-op threads for inference (1: exact)   |
 | SDP_QUEUE                | celery                                     | broker queue jobs are sent to (= workers')  |
 
 Nothing here runs at import time: the app factory, the CLI and the workers call `get_settings()`.
@@ -51,7 +51,13 @@ class Settings(BaseSettings):
     batch_max_wait_ms: float = Field(
         default=0.0, ge=0, description="Wait this long for a batch to fill; 0 = continuous batching."
     )
-    torch_threads: int | None = Field(default=None, ge=1, description="torch intra-op threads for inference.")
+    torch_threads: int = Field(
+        default=1,
+        ge=1,
+        description="torch intra-op threads for inference. At 1 a micro-batched /act answer is "
+        "bit-identical to the answer alone; with more, MKL's multi-threaded kernels split work by batch "
+        "size and can round differently (lower latency for one request, no exactness guarantee).",
+    )
     queue: str = Field(default="celery", min_length=1, description="Broker queue jobs are sent to.")
     max_train_steps: int = Field(
         default=1_000_000, ge=1, description="Upper bound on `steps` of a learn request."

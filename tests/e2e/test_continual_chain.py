@@ -1,5 +1,6 @@
-"""The whole flow through the HTTP API, on the embedded stack that `sdp serve` runs: a SQLite
-registry and the filesystem broker in one data dir, and a real worker process beside the app.
+"""The whole flow through the HTTP API, with a real worker process beside the app, in both modes:
+embedded (what `sdp serve` runs: a SQLite registry and the filesystem broker in one data dir) and
+distributed (Redis broker, PostgreSQL registry; skipped when they are unreachable).
 
 A learns (base), B learns (continual), C transfers (router and obs encoder only), each job followed
 over GET /jobs/{id} while it runs. A's served actions stay bit-identical, and C trains at most 0.5%
@@ -19,14 +20,12 @@ from fastapi.testclient import TestClient
 
 from sdp.data.synthetic import OBS_DIMS
 from service.app import create_app
-from service.db import upgrade
-from service.settings import Settings
-from tests.workers.harness import WorkerProc, dataset_bytes
-from workers.run import start_worker_process
+from tests.workers.harness import WorkerProc, dataset_bytes, make_stack
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
 
 WORKER_ENV = {
+    "SDP_MODEL_CONFIG": "{}",  # the default model
     "SDP_TRAIN_CONFIG": json.dumps({"batch_size": 16, "warmup_steps": 2, "bf16": False}),
     "SDP_WORKER_TORCH_THREADS": "1",
     "SDP_PROGRESS_INTERVAL_S": "0.3",
@@ -68,13 +67,11 @@ def act(client: TestClient, task: str) -> list[list[float]]:
     return r.json()["actions"]
 
 
-def test_base_continual_transfer_chain(tmp_path: Path) -> None:
-    settings = Settings(data_dir=tmp_path / "data")
-    settings.ensure_dirs()
-    upgrade(settings.db_url)
-    log = tmp_path / "worker.log"
-    worker = WorkerProc("w", start_worker_process(settings, env=WORKER_ENV, stdout=log.open("ab")), log)
-    try:
+@pytest.mark.parametrize("mode", ["embedded", "distributed"])
+def test_base_continual_transfer_chain(mode: str, tmp_path: Path) -> None:
+    with make_stack(mode, tmp_path) as stack:
+        worker = stack.start_worker("w", **WORKER_ENV)
+        settings = stack.settings.model_copy(update={"queue": stack.queue})
         with TestClient(create_app(settings)) as client:
             ids = []
             for kind in (0, 1, 2):
@@ -101,5 +98,3 @@ def test_base_continual_transfer_chain(tmp_path: Path) -> None:
             assert 0 < params["trainable"] <= 0.005 * params["total"]
             for task in ("B", "C"):
                 assert len(act(client, task)) == 8  # Ta actions
-    finally:
-        worker.stop()

@@ -80,14 +80,15 @@ def test_expert_evaluations_per_token_is_k(pool: int) -> None:
 
 
 def test_row_results_do_not_depend_on_the_batch() -> None:
+    """At inference a request's rows give the same bits alone or in any batch (serving's promise)."""
     layer = make_layer(pool=16)
-    x = torch.randn(9, 10, 32)
+    x = torch.randn(33, 10, 32)
     with torch.no_grad():
         together = layer(x, "t")
-        alone = torch.cat([layer(x[i : i + 1], "t") for i in range(9)])
-        single_token = torch.stack([layer(x[0:1, j : j + 1], "t")[0, 0] for j in range(10)])
+        alone = torch.cat([layer(x[i : i + 1], "t") for i in range(33)])
+        some = layer(x[5:9], "t")
     assert torch.equal(together, alone)
-    assert torch.equal(together[0], single_token)
+    assert torch.equal(together[5:9], some)
 
 
 def test_record_and_aux_are_only_filled_when_asked() -> None:
@@ -118,17 +119,15 @@ def test_banks_stay_in_id_order_whatever_order_they_arrive() -> None:
     layer.add_router("x", [0, 1, 4, 5])
 
 
-def test_small_and_large_inference_paths_agree_bit_for_bit() -> None:
-    from sdp.moe import SMALL_DISPATCH_ROWS
-
+def test_inference_follows_weight_updates_and_matches_training_path() -> None:
     layer = make_layer(pool=16, banks=2)
-    x = torch.randn(64, 10, 32)  # 1280 routed rows: the grouped path
-    assert x.shape[0] * x.shape[1] * layer.top_k > SMALL_DISPATCH_ROWS
+    x = torch.randn(64, 10, 32)
     with torch.no_grad():
-        big = layer(x, "t")
-        for i in (0, 17, 63):
-            assert torch.equal(layer(x[i : i + 1], "t")[0], big[i])  # 20 rows: the small path
-    with torch.no_grad():  # the cache follows weight updates
+        inference = layer(x, "t")
+    with torch.enable_grad():
+        training = layer(x, "t")  # the grouped-matmul path
+    torch.testing.assert_close(inference, training.detach(), atol=1e-5, rtol=1e-5)
+    with torch.no_grad():  # the stacked-weights cache follows weight updates
         layer.banks[0].w1.add_(1.0)
         torch.testing.assert_close(
             layer(x[:1], "t"), dense_reference(layer, x[:1], "t"), atol=1e-4, rtol=1e-4

@@ -88,3 +88,24 @@ def test_param_counts(policy: SparseDiffusionPolicy) -> None:
     layer = policy.moe_layers[0]
     per_expert = sum(p[0].numel() for p in layer.banks[0].parameters())
     assert c["total"] - c["active"] == policy.cfg.n_layer * (4 - 2) * per_expert
+
+
+def test_batched_equals_alone_on_the_default_model_at_any_batch_size() -> None:
+    """The serving guarantee on the real model size, where BLAS kernel choice by row count would show:
+    every row of batches of 2..33 requests equals that request computed alone."""
+    torch.manual_seed(0)
+    cfg = ModelConfig()
+    pol = SparseDiffusionPolicy(cfg)
+    spec, _, norm = make_task("a", 0, cfg)
+    add_task(pol, spec, Stage.BASE, {"a": norm})
+    o = obs(pol, 33, seed=4)
+    noise = torch.randn(33, cfg.horizon, cfg.action_dim, generator=torch.Generator().manual_seed(5))
+    alone = [
+        pol.predict_action({k: v[i : i + 1] for k, v in o.items()}, "a", noise=noise[i : i + 1])
+        for i in (0, 32)
+    ]
+    for B in (2, 4, 5, 17, 33):
+        together = pol.predict_action({k: v[:B] for k, v in o.items()}, "a", noise=noise[:B])
+        assert torch.equal(together[0], alone[0][0]), B
+        if B == 33:
+            assert torch.equal(together[32], alone[1][0])

@@ -94,3 +94,30 @@ def test_the_batcher_waits_for_a_batch_when_asked_and_survives_close(populated: 
     batcher.close()
     late = batcher.submit(*reqs[0]).result(timeout=30)  # an evicted policy still answers late requests
     assert torch.equal(late, got[0])
+
+
+def test_a_new_batcher_thread_answers_like_every_later_call() -> None:
+    """The first request runs in a fresh thread, whose OpenMP/MKL pools start at the machine's
+    default size, not torch's setting: unless the batcher aligns them, its GEMMs round differently."""
+    from sdp.config import ModelConfig, TaskSpec
+    from sdp.normalizer import Normalizer
+    from sdp.policy import SparseDiffusionPolicy
+    from sdp.stages import Stage, add_task
+
+    torch.manual_seed(0)
+    spec = TaskSpec("t", {"object": 10, "robot0_eef_pos": 3}, 7)
+    policy = SparseDiffusionPolicy(ModelConfig())
+    norm = Normalizer.fit(torch.randn(64, 13), torch.randn(64, 7))
+    add_task(policy, spec, Stage.BASE, {"t": norm})
+    policy.eval()
+    obs = {k: torch.randn(1, 2, d) for k, d in spec.obs_dims.items()}
+    noise = torch.randn(1, 10, 7)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # differs from the default on any machine with 2 or more cores
+    try:
+        batcher = Batcher(policy, "t", max_batch=4)
+        answers = [batcher.submit(obs, noise).result() for _ in range(3)]
+        batcher.close()
+    finally:
+        torch.set_num_threads(threads)
+    assert torch.equal(answers[0], answers[1]) and torch.equal(answers[1], answers[2])
