@@ -9,7 +9,14 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from service.dashboard import schemas as m
-from service.dashboard.queries import StageInfo, _check_layer, _current_frequencies, _shape, stages
+from service.dashboard.queries import (
+    EVAL_COLUMNS,
+    StageInfo,
+    _check_layer,
+    _current_frequencies,
+    _shape,
+    stages,
+)
 from service.models import Evaluation, Expert
 from service.registry.types import TRUNK_STAGES
 
@@ -32,18 +39,7 @@ def continual(s: Session) -> m.ContinualView:
     (i, j): task j's latest version as of stage i and an evaluation of that version."""
     st = stages(s)
     evals: dict[tuple[str, int], list[Any]] = defaultdict(list)
-    for r in s.execute(
-        select(
-            Evaluation.id,
-            Evaluation.task,
-            Evaluation.version,
-            Evaluation.success_rate,
-            Evaluation.episodes,
-            Evaluation.ci_low,
-            Evaluation.ci_high,
-            Evaluation.created_at,
-        ).order_by(Evaluation.created_at, Evaluation.id)
-    ):
+    for r in s.execute(select(*EVAL_COLUMNS).order_by(Evaluation.created_at, Evaluation.id)):
         evals[(r.task, r.version)].append(r)
     columns: list[str] = []
     for x in st:

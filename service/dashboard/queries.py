@@ -21,6 +21,18 @@ from service.dashboard.cache import LRU
 from service.models import Alias, Evaluation, Expert, Job, RouterCandidate, RouterVersion, Stage, Task
 from service.registry.types import JOB_STATUSES, InvalidInput, NotFound
 
+# the columns of an evaluation that the views show
+EVAL_COLUMNS = (
+    Evaluation.id,
+    Evaluation.task,
+    Evaluation.version,
+    Evaluation.success_rate,
+    Evaluation.episodes,
+    Evaluation.ci_low,
+    Evaluation.ci_high,
+    Evaluation.created_at,
+)
+
 START_COMMANDS = [
     "sdp serve                     # API, dashboard and a worker on http://127.0.0.1:8000",
     "sdp demos generate --task lift --episodes 100 --out lift.hdf5",
@@ -187,17 +199,7 @@ def tasks(s: Session) -> m.TasksView:
     }
     evals: dict[str, list[m.EvalSummary]] = defaultdict(list)
     q = (
-        select(
-            Evaluation.id,
-            Evaluation.task,
-            Evaluation.version,
-            Evaluation.success_rate,
-            Evaluation.episodes,
-            Evaluation.ci_low,
-            Evaluation.ci_high,
-            Evaluation.created_at,
-            Evaluation.job_id,
-        )
+        select(*EVAL_COLUMNS, Evaluation.job_id)
         .join(Alias, and_(Alias.task == Evaluation.task, Alias.version == Evaluation.version))
         .order_by(Evaluation.created_at.desc(), Evaluation.id.desc())
     )

@@ -20,6 +20,7 @@ span.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import os
 import shutil
@@ -88,21 +89,18 @@ def sqlite_template(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
-@pytest.fixture(scope="session")
-def pg_server_url() -> Iterator[str]:
-    """A migrated, private PostgreSQL schema for this session (skips if the server is down)."""
+@contextlib.contextmanager
+def pg_schema(prefix: str = "sdp_wk") -> Iterator[str]:
+    """A migrated PostgreSQL schema of its own (skips when the server is unreachable)."""
     base = os.environ.get("SDP_TEST_POSTGRES_URL", DEFAULT_PG_URL)
-    base = (
-        base.replace("postgresql://", "postgresql+psycopg://", 1)
-        if base.startswith("postgresql://")
-        else base
-    )
-    schema = f"sdp_test_{os.getpid()}_{uuid.uuid4().hex[:8]}"
+    if base.startswith("postgresql://"):
+        base = "postgresql+psycopg://" + base[len("postgresql://") :]
+    schema = f"{prefix}_{os.getpid()}_{uuid.uuid4().hex[:8]}"
     try:
         admin = create_engine(base, connect_args={"connect_timeout": 3})
         with admin.begin() as conn:
             conn.execute(text(f'CREATE SCHEMA "{schema}"'))
-    except Exception as e:  # noqa: BLE001 - any connection failure means: skip PostgreSQL
+    except Exception as e:  # noqa: BLE001
         pytest.skip(
             f"PostgreSQL at {make_url(base).render_as_string(hide_password=True)} is unreachable: {e}"
         )
@@ -118,6 +116,13 @@ def pg_server_url() -> Iterator[str]:
         with admin.begin() as conn:
             conn.execute(text(f'DROP SCHEMA "{schema}" CASCADE'))
         admin.dispose()
+
+
+@pytest.fixture(scope="session")
+def pg_server_url() -> Iterator[str]:
+    """A migrated, private PostgreSQL schema for this session (skips if the server is down)."""
+    with pg_schema("sdp_test") as url:
+        yield url
 
 
 def _empty_pg(url: str) -> None:

@@ -27,7 +27,6 @@ from typing import Any
 
 import numpy as np
 import pytest
-from sqlalchemy import create_engine, text
 from sqlalchemy.engine import make_url
 
 from sdp.data.robomimic import write_demos
@@ -35,13 +34,13 @@ from sdp.data.synthetic import synthetic_demos
 from service.db import upgrade
 from service.registry import JobInfo, Registry
 from service.settings import Settings
+from tests.service.fixtures import pg_schema
 from tests.workers.tcp_proxy import TcpProxy
 from workers.celery_app import make_app
 from workers.run import start_worker_process
 from workers.settings import WorkerSettings
 from workers.tasks import send_job
 
-DEFAULT_PG_URL = "postgresql+psycopg://postgres@127.0.0.1:5432/test"
 DEFAULT_REDIS_URL = "redis://127.0.0.1:6379/15"
 TINY_MODEL = {"n_layer": 2, "n_emb": 64, "n_head": 4, "expert_hidden": 64, "n_experts": 4, "n_new_experts": 2}
 FAST_TRAIN = {"batch_size": 16, "warmup_steps": 2, "bf16": False}
@@ -81,33 +80,6 @@ def lift_like_dataset(n_episodes: int = 4, length: int = 30) -> bytes:
 
 
 # -- databases and brokers ---------------------------------------------------------------------------
-@contextlib.contextmanager
-def pg_schema() -> Iterator[str]:
-    """A migrated PostgreSQL schema of its own (skips when the server is unreachable)."""
-    base = os.environ.get("SDP_TEST_POSTGRES_URL", DEFAULT_PG_URL)
-    if base.startswith("postgresql://"):
-        base = "postgresql+psycopg://" + base[len("postgresql://") :]
-    schema = f"sdp_wk_{os.getpid()}_{uuid.uuid4().hex[:8]}"
-    try:
-        admin = create_engine(base, connect_args={"connect_timeout": 3})
-        with admin.begin() as conn:
-            conn.execute(text(f'CREATE SCHEMA "{schema}"'))
-    except Exception as e:  # noqa: BLE001
-        pytest.skip(f"PostgreSQL is unreachable: {e}")
-    url = (
-        make_url(base)
-        .update_query_dict({"options": f"-csearch_path={schema}"})
-        .render_as_string(hide_password=False)
-    )
-    try:
-        upgrade(url)
-        yield url
-    finally:
-        with admin.begin() as conn:
-            conn.execute(text(f'DROP SCHEMA "{schema}" CASCADE'))
-        admin.dispose()
-
-
 def redis_url() -> str:
     url = os.environ.get("SDP_TEST_REDIS_URL", DEFAULT_REDIS_URL)
     import redis
