@@ -40,9 +40,10 @@ from service.cli.remote import check_finished, console, follow_job
 # (task, learn mode): lift on an empty registry is a base stage
 STAGES = [("lift", "auto"), ("can", "continual"), ("stack", "transfer")]
 STAGE_KIND = {"auto": "base", "continual": "continual", "transfer": "transfer"}
-# Sized for ~25 minutes on a 2-core CPU (measured: lift reached 100% of 30 episodes after 1000 steps
-# at batch 256; can 40% after 1500). `--steps N` sets every stage; `make tables` trains far longer.
-FULL = {"demos": 50, "steps": {"lift": 800, "can": 1500, "stack": 1000}, "episodes": 10, "max_steps": None}
+# Sized for under 25 minutes on a 2-core CPU. Measured: 50 demos with lift 800 / can 1500 steps gave
+# lift 80% and can 10% (10.6 min); the tables' runs (150 demos) reached lift 100% after 2000 steps
+# and can 94% after 2000. `--steps N` sets every stage; `make tables` trains longer.
+FULL = {"demos": 100, "steps": {"lift": 1000, "can": 2000, "stack": 1500}, "episodes": 20, "max_steps": None}
 QUICK = {"demos": 6, "steps": 20, "episodes": 2, "max_steps": 40}
 QUICK_ENV = {
     "SDP_MODEL_CONFIG": json.dumps(
@@ -67,13 +68,13 @@ def parse_args() -> argparse.Namespace:
         "--quick", action="store_true", help="Smoke test: tiny model, 6 demos, 20 steps, 2 episodes."
     )
     p.add_argument("--stop", action="store_true", help="Stop the server a previous run left running.")
-    p.add_argument("--demos", type=int, help="Demonstration episodes per task (default: 50; quick: 6).")
+    p.add_argument("--demos", type=int, help="Demonstration episodes per task (default: 100; quick: 6).")
     p.add_argument(
         "--steps",
         type=int,
-        help="Training steps of every stage (default: lift 800, can 1500, stack 1000; quick: 20).",
+        help="Training steps of every stage (default: lift 1000, can 2000, stack 1500; quick: 20).",
     )
-    p.add_argument("--episodes", type=int, help="Evaluation episodes per task (default: 10; quick: 2).")
+    p.add_argument("--episodes", type=int, help="Evaluation episodes per task (default: 20; quick: 2).")
     return p.parse_args()
 
 
