@@ -70,6 +70,11 @@ def parse() -> argparse.Namespace:
     ap.add_argument("--multitask-steps", type=int, default=None, help="Table C steps (default 2 x --steps)")
     ap.add_argument("--eval-workers", type=int, default=2, help="processes per in-library evaluation")
     ap.add_argument("--max-steps", type=int, default=None, help="episode step cap (default: each task's own)")
+    ap.add_argument(
+        "--render",
+        action="store_true",
+        help="only rewrite docs/results.md and the JSON from the recorded state (give the run's other options too)",
+    )
     return ap.parse_args()
 
 
@@ -307,7 +312,7 @@ class Harness:
         units = self.state.data["units"]
         wall = sum(u.get("wall_s", 0) for u in units.values())
         meta = {
-            "command": "python " + " ".join(shlex.quote(x) for x in sys.argv),
+            "command": "python " + " ".join(shlex.quote(x) for x in sys.argv if x != "--render"),
             "machine": f"{cpu}, {torch.get_num_threads()} torch threads, {platform.system()} {platform.release()}",
             "versions": f"python {platform.python_version()}, torch {torch.__version__}, robosuite 1.5.2, mujoco 3.3.7",
             "settings": f"{self.a.demos} demos attempted per task, {self.a.episodes} episodes per cell, "
@@ -322,4 +327,8 @@ class Harness:
 
 
 if __name__ == "__main__":
-    Harness(parse()).run()
+    harness = Harness(parse())
+    if harness.a.render:
+        harness.render()
+    else:
+        harness.run()

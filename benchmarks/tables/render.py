@@ -87,6 +87,44 @@ def ablation(st: State) -> list[str]:
     return lines
 
 
+def forgetting(st: State) -> list[str]:
+    """Per row of Table A: each earlier task's later evaluations against its evaluation when learned,
+    episode by episode (same seeds, so an unchanged policy gives the same outcomes)."""
+    lines = []
+    for row, label in (("sdp", "SDP"), ("fft", "FFT")):
+        for j, task in enumerate(CHAIN):
+            first = st.get(f"A/{row}/s{j + 1}/eval/{task}")
+            for i in range(j + 1, 3):
+                later = st.get(f"A/{row}/s{i + 1}/eval/{task}")
+                if not first or not later:
+                    continue
+                a, b = first.get("episode_success") or [], later.get("episode_success") or []
+                same = sum(x == y for x, y in zip(a, b))
+                verdict = "identical" if a == b else f"{same}/{len(a)} episodes with the same outcome"
+                lines.append(
+                    f"- {label}, {task} after stage {i + 1} vs when learned (stage {j + 1}): "
+                    f"{first['success_rate']:.2f} → {later['success_rate']:.2f}, {verdict}"
+                )
+    return lines or ["- (no earlier-task evaluations yet)"]
+
+
+def wall_times(st: State) -> list[str]:
+    lines = ["| Unit | Wall | Detail |", "|---|---|---|"]
+    for key, u in st.data["units"].items():
+        detail = ""
+        if "train" in u and isinstance(u["train"], dict):
+            t = u["train"]
+            detail = f"{u.get('steps', '?')} steps, {t.get('samples_per_s', 0):,.0f} samples/s"
+        elif "n_episodes" in u:
+            detail = f"{u['n_episodes']} episodes, mean {u.get('mean_steps', 0):.0f} env steps"
+        elif "kept" in u:
+            detail = f"kept {u['kept']} of {u['attempted']} demos"
+        elif "steps" in u:
+            detail = f"{u['steps']} steps"
+        lines.append(f"| {key} | {u.get('wall_s', 0) / 60:.1f} min | {detail} |")
+    return lines
+
+
 def render(st: State, meta: dict[str, Any]) -> str:
     out = [
         "# The paper's tables at CPU scale",
@@ -107,6 +145,10 @@ def render(st: State, meta: dict[str, Any]) -> str:
         "",
         *table_a(st),
         "",
+        "Earlier tasks, episode by episode (the evaluation seeds are the same in every cell):",
+        "",
+        *forgetting(st),
+        "",
         "## Table B: router-only transfer (paper Table 4 form)",
         "",
         *table_b(st),
@@ -123,4 +165,5 @@ def render(st: State, meta: dict[str, Any]) -> str:
     notes = meta.get("notes") or []
     if notes:
         out += ["## Notes", "", *[f"- {n}" for n in notes], ""]
+    out += ["## Wall times", "", *wall_times(st), ""]
     return "\n".join(out)
