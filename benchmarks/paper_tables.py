@@ -19,10 +19,15 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script from anywhere
 
+import os  # noqa: E402
+
+# In-library stages train in this process beside the service's worker: spinning OpenMP threads of two
+# processes on the same cores ran 5-7x slower (see workers/celery_app.py). Set before torch loads.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 import argparse
 import json
 import multiprocessing
-import os
 import platform
 import shlex
 import sqlite3
