@@ -24,6 +24,7 @@ from sdp.config import ModelConfig, TaskSpec
 from sdp.data.types import canonicalize_obs
 from sdp.moe import RoutingRecord
 from sdp.policy import SparseDiffusionPolicy
+from sdp.seeding import episode_seed
 
 BUNDLE_FORMAT = "sdp-bundle/1"
 
@@ -31,17 +32,21 @@ BUNDLE_FORMAT = "sdp-bundle/1"
 class TaskPolicy:
     """Wraps (policy, task) in the evaluator's protocol: obs history (To, D) per key -> (Ta, Da).
 
-    The noise generator is re-seeded at every episode start, so an episode is reproducible whichever
-    process runs it. `trace` returns the router scores of every layer at the last denoising step.
+    Call j of an episode started with `reset(seed)` draws its diffusion noise from the seed
+    `episode_seed(seed, j)` (sdp/seeding.py): an episode is reproducible whichever process runs it,
+    and a client sending those seeds to `/policy/{task}/act` gets the same actions. `trace` returns
+    the router scores of every layer at the last denoising step.
     """
 
     def __init__(self, policy: SparseDiffusionPolicy, task: str, seed: int = 0):
         self.policy, self.task, self.seed = policy, task, seed
         self.n_obs_steps = policy.cfg.n_obs_steps
-        self.generator = torch.Generator().manual_seed(seed)
+        self.reset()
 
     def reset(self, seed: int | None = None) -> None:
-        self.generator = torch.Generator().manual_seed(self.seed if seed is None else seed)
+        """Start an episode (seed: the episode's seed; default: the policy's own)."""
+        self.episode = self.seed if seed is None else seed
+        self.calls = 0
 
     def _batch(self, obs_history: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
         obs = canonicalize_obs(obs_history)
@@ -49,7 +54,9 @@ class TaskPolicy:
         return {k: torch.as_tensor(np.asarray(obs[k], dtype=np.float32))[None] for k in keys if k in obs}
 
     def __call__(self, obs_history: dict[str, np.ndarray]) -> np.ndarray:
-        actions = self.policy.predict_action(self._batch(obs_history), self.task, generator=self.generator)
+        gen = torch.Generator().manual_seed(episode_seed(self.episode, self.calls))
+        self.calls += 1
+        actions = self.policy.predict_action(self._batch(obs_history), self.task, generator=gen)
         return actions[0].cpu().numpy()
 
     def trace(self, obs_history: dict[str, np.ndarray]) -> dict[str, Any]:

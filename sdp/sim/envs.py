@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from sdp.data.types import canonical_obs_key
+from sdp.seeding import episode_seed  # noqa: F401  (re-exported: sdp.sim.envs.episode_seed)
 
 ROBOT = "Panda"
 ENV_VERSION = "1.5.2"  # the robosuite version these tasks were built and tuned with
@@ -120,11 +121,6 @@ def env_args(task: str, seed: int = 0) -> dict[str, Any]:
         "type": 1,  # robomimic's EnvType.ROBOSUITE_TYPE
         "env_kwargs": default_env_kwargs(seed),
     }
-
-
-def episode_seed(seed: int, index: int) -> int:
-    """The seed of episode `index` of a run seeded `seed` (a 32-bit int, distinct across (seed, index))."""
-    return int(np.random.SeedSequence([int(seed), int(index)]).generate_state(1)[0])
 
 
 def make_env(task: str, seed: int = 0, **overrides: Any) -> SimEnv:

@@ -6,6 +6,7 @@ import json
 import math
 from typing import Any
 
+import numpy as np
 import torch
 from fastapi.testclient import TestClient
 
@@ -114,3 +115,22 @@ def test_not_json_and_unknown_task(populated: Registry, client: TestClient) -> N
     assert r.status_code == 422
     r = client.post("/policy/zzz/act", json={"obs": history(client, "a")})
     assert r.status_code == 404 and r.json()["field"] == "task" and "zzz" in r.json()["detail"]
+
+
+def test_act_with_episode_seeds_replays_the_evaluators_policy(
+    populated: Registry, client: TestClient
+) -> None:
+    """The evaluator's policy draws call j's noise from episode_seed(episode seed, j); /act with that
+    seed returns the same chunk, so a client can replay an evaluation over HTTP (closed_loop.py)."""
+    from sdp.bundle import TaskPolicy
+    from sdp.seeding import episode_seed
+
+    obs = history(client, "a")
+    policy, _ = populated.task_policy("a")
+    in_process = TaskPolicy(policy, "a")
+    in_process.reset(seed=1234)
+    frames = {k: np.asarray(v, np.float32) for k, v in obs.items()}
+    for j in range(3):
+        r = client.post("/policy/a/act", json={"obs": obs, "seed": episode_seed(1234, j)})
+        assert r.status_code == 200, r.text
+        assert np.array_equal(np.asarray(r.json()["actions"], np.float32), in_process(frames)), j
