@@ -46,4 +46,4 @@ def evaluate_saved(
     )
     d = res.to_dict()
     keep = ("task", "success_rate", "ci95", "n_episodes", "successes", "mean_steps", "seed", "wall_time")
-    return {k: d[k] for k in keep}
+    return {k: d[k] for k in keep} | {"episode_success": [bool(e["success"]) for e in d["episodes"]]}

@@ -98,9 +98,12 @@ def forgetting(st: State) -> list[str]:
                 later = st.get(f"A/{row}/s{i + 1}/eval/{task}")
                 if not first or not later:
                     continue
-                a, b = first.get("episode_success") or [], later.get("episode_success") or []
-                same = sum(x == y for x, y in zip(a, b))
-                verdict = "identical" if a == b else f"{same}/{len(a)} episodes with the same outcome"
+                a, b = first.get("episode_success"), later.get("episode_success")
+                if not a or not b:
+                    verdict = "per-episode outcomes not recorded"
+                else:
+                    same = sum(x == y for x, y in zip(a, b))
+                    verdict = "identical" if a == b else f"{same}/{len(a)} episodes with the same outcome"
                 lines.append(
                     f"- {label}, {task} after stage {i + 1} vs when learned (stage {j + 1}): "
                     f"{first['success_rate']:.2f} → {later['success_rate']:.2f}, {verdict}"
