@@ -206,8 +206,11 @@ def test_export_runs_offline_like_act(populated: Registry, client: TestClient, t
     path.write_bytes(r.content)
     offline = sdp.load_bundle(path, seed=5)
     obs = {k: np.full((2, d), 0.2, np.float32) for k, d in offline.policy.tasks["b"].obs_dims.items()}
+    from sdp.seeding import episode_seed
+
+    # the bundle's first call of an episode seeded 5 draws the noise that /act draws for that seed
     served = client.post(
-        "/policy/b/act", json={"obs": {k: v.tolist() for k, v in obs.items()}, "seed": 5}
+        "/policy/b/act", json={"obs": {k: v.tolist() for k, v in obs.items()}, "seed": episode_seed(5, 0)}
     ).json()
     assert offline(obs).tolist() == served["actions"]
     assert sorted(offline.policy.moe_layers[0].expert_ids()) == [0, 1, 2, 3, 4, 5]
