@@ -42,7 +42,7 @@ from benchmarks.tables.state import State
 from sdp.bundle import load_bundle
 from sdp.data.robomimic import read_demos, write_demos
 from sdp.data.types import DEFAULT_OBS_KEYS
-from sdp.sim.envs import episode_seed
+from sdp.seeding import episode_seed
 
 TASKS = ("lift", "can", "square", "stack")
 DEMO_SEED = {"lift": 0, "can": 1, "square": 2, "stack": 3}  # demos: episode_seed(DEMO_SEED[t], i)

@@ -27,7 +27,8 @@ import numpy as np
 
 from sdp.client import Client, ClientError
 from sdp.data.types import canonical_obs_key
-from sdp.sim.envs import episode_seed, make_env, task_spec
+from sdp.seeding import episode_seed
+from sdp.sim.envs import make_env, task_spec
 from sdp.sim.stats import wilson_interval
 
 

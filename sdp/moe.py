@@ -228,7 +228,7 @@ class MoELayer(nn.Module):
         return (y_rows.view(N, K, d) * gate.unsqueeze(-1)).sum(1)  # (N, d)
 
     def _dispatch_grouped(self, xf: Tensor, idx: Tensor, gate: Tensor, task: str) -> Tensor:
-        """Training and large batches: per bank, only the rows routed to its experts, singleton
+        """Training: per bank, only the rows routed to its experts, singleton
         groups padded to two rows (a lone row would run as GEMV)."""
         N, d = xf.shape
         K = idx.shape[1]

@@ -29,7 +29,6 @@ from typing import Any
 import numpy as np
 
 from sdp.data.types import canonical_obs_key
-from sdp.seeding import episode_seed  # noqa: F401  (re-exported: sdp.sim.envs.episode_seed)
 
 ROBOT = "Panda"
 ENV_VERSION = "1.5.2"  # the robosuite version these tasks were built and tuned with

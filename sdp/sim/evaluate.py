@@ -29,7 +29,8 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from sdp.sim.envs import SimEnv, episode_seed, make_env, task_spec
+from sdp.seeding import episode_seed
+from sdp.sim.envs import SimEnv, make_env, task_spec
 from sdp.sim.stats import wilson_interval
 
 log = logging.getLogger(__name__)

@@ -19,6 +19,7 @@ Action facts (robosuite 1.5.2, BASIC controller): position delta ±1 is ±5 cm a
 
 from __future__ import annotations
 
+import abc
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -101,7 +102,7 @@ def wrap(a: float, period: float = 2 * np.pi) -> float:
 # -- the state machine ------------------------------------------------------------------------------
 
 
-class ScriptedPolicy:
+class ScriptedPolicy(abc.ABC):
     """Base class: phase bookkeeping, servoing, jitter. Subclasses define `plan(obs) -> action`."""
 
     task = ""
@@ -155,8 +156,9 @@ class ScriptedPolicy:
         self.phase_steps += 1
         return np.clip(action, -1.0, 1.0)
 
+    @abc.abstractmethod
     def plan(self, obs: Mapping[str, np.ndarray]) -> np.ndarray:
-        raise NotImplementedError
+        """The action (7,) for the newest observation, advancing the phase machine."""
 
     # -- helpers for subclasses ------------------------------------------------------------------
 
@@ -209,12 +211,13 @@ class PickPlaceScript(ScriptedPolicy):
     retreat = 0.12  # how far up to move after releasing
     place_tol = 0.006  # horizontal error of the object allowed before lowering it
 
+    @abc.abstractmethod
     def obj_pos(self, obs: Mapping[str, np.ndarray]) -> np.ndarray:
-        raise NotImplementedError
+        """The object's position (3,)."""
 
+    @abc.abstractmethod
     def grasp(self, obs: Mapping[str, np.ndarray]) -> tuple[np.ndarray, float]:
         """(site position (3,), gripper yaw) for grasping the object where it is now."""
-        raise NotImplementedError
 
     def goal(self, obs: Mapping[str, np.ndarray]) -> tuple[np.ndarray, float] | None:
         """(object position (3,) to put it down at, gripper yaw change still to make), or None.
@@ -451,7 +454,8 @@ def collect_demos(
     shows how to recover from perturbations (as in DART). `jitter` in [0, 1] varies the waypoints per
     episode. Each kept demo ends at its first successful step. `progress(done, total, kept)`.
     """
-    from sdp.sim.envs import episode_seed, make_env
+    from sdp.seeding import episode_seed
+    from sdp.sim.envs import make_env
 
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")

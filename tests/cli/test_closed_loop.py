@@ -21,7 +21,7 @@ def run_example(*args: str) -> subprocess.CompletedProcess[str]:
 
 
 def test_closed_loop_runs_episodes_and_prints_the_success_rate(served: Served, learned: Learned) -> None:
-    from sdp.sim.envs import episode_seed
+    from sdp.seeding import episode_seed
 
     args = ("--task", "lift", "--episodes", "2", "--max-steps", "10", "--seed", "5", "--url", served.url)
     res = run_example(*args)

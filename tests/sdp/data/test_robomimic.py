@@ -241,7 +241,8 @@ def test_generated_file_passes_validation(tmp_path):
 
 def _write_raw(path, task, n_demos, steps):
     """Record demos the way robosuite's collect_human_demonstrations.py stores them."""
-    from sdp.sim.envs import episode_seed, make_env
+    from sdp.seeding import episode_seed
+    from sdp.sim.envs import make_env
     from sdp.sim.scripted import make_scripted_policy
 
     env = make_env(task, seed=0)

@@ -3,11 +3,11 @@ import json
 import numpy as np
 import pytest
 
+from sdp.seeding import episode_seed
 from sdp.sim.envs import (
     TASKS,
     UNREPRODUCIBLE_OBS,
     env_args,
-    episode_seed,
     make_env,
     make_env_from_args,
     task_spec,

@@ -4,7 +4,7 @@ import json
 import numpy as np
 import pytest
 
-from sdp.sim.envs import episode_seed
+from sdp.seeding import episode_seed
 from sdp.sim.evaluate import EvalResult, Policy, evaluate
 from sdp.sim.scripted import make_scripted_policy
 

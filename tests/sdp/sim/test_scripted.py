@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
 
-from sdp.sim.envs import episode_seed, make_env
+from sdp.seeding import episode_seed
+from sdp.sim.envs import make_env
 from sdp.sim.scripted import (
     SCRIPTS,
     collect_demos,
