@@ -51,7 +51,7 @@ class Unit:
     """One stage: trained from `parent`'s saved policy (None: an empty policy), then evaluated."""
 
     name: str
-    task: str
+    task: str  # "lift+can": a multitask stage of both (evaluated on each; `final` is the first's)
     stage: str  # base / continual / transfer
     parent: str | None
     steps: int
@@ -78,8 +78,29 @@ def _units() -> list[Unit]:
             "continual stage, TrainConfig defaults",
             eval_old=("lift",),
         ),
+        # the paper's transfer library: its base tasks trained together (8 experts, top-2), so the
+        # frozen trunk is not one task's alone; 2000 steps per task
+        Unit("mt", "lift+can", "base", None, 4000, "multitask base (lift + can together)"),
+        # Deliver 0 as the issue states it: lift and then can, both at the TrainConfig defaults
+        Unit("lift/default", "lift", "base", None, 3000, "base stage, TrainConfig defaults"),
+        Unit(
+            "can/chain",
+            "can",
+            "continual",
+            "lift/default",
+            3000,
+            "continual stage after lift/default, TrainConfig defaults",
+            eval_old=("lift",),
+        ),
     ]
     steps = 1000  # every arm of a comparison trains the same steps
+    # from the multitask library: stack (not in it) and bread (can's nearest sibling: the same bin
+    # row, grasped like a cube)
+    for task in ("stack", "bread"):
+        u.append(
+            Unit(f"{task}/mt-t7", task, "transfer", "mt", steps, "default transfer from the multitask base")
+        )
+    u.append(Unit("bread/scratch", "bread", "base", None, steps, "from scratch, same steps (the bar)"))
     for task in ("stack", "milk"):  # stack: not in the library; milk: can's sibling (same keys, own bin)
         u.append(Unit(f"{task}/scratch", task, "base", None, steps, "from scratch, same steps (the bar)"))
         arms = {
@@ -112,18 +133,22 @@ class Study:
     def __init__(self, work: Path, workers: int):
         self.work, self.workers = work, workers
         self.state_path = work / "state.json"
-        self.state: dict[str, Any] = (
-            json.loads(self.state_path.read_text()) if self.state_path.exists() else {}
-        )
-        self.mine: set[str] = set()  # units this process ran
+        self.results_path = REPO / "benchmarks" / "results" / "transfer_study.json"
+        if self.state_path.exists():
+            self.state: dict[str, Any] = json.loads(self.state_path.read_text())
+        elif self.results_path.exists():  # a fresh checkout: what earlier runs recorded, policies aside
+            self.state = json.loads(self.results_path.read_text())["units"]
+            self.mine = set(self.state)
+        else:
+            self.state = {}
+        self.mine: set[str] = getattr(self, "mine", set())  # units this process ran (or adopted)
 
     def save(self) -> None:
         """Write this process's units over what is on disk (another run may have added its own)."""
         disk = json.loads(self.state_path.read_text()) if self.state_path.exists() else {}
         self.state = {**disk, **{k: v for k, v in self.state.items() if k in self.mine}}
         self.state_path.write_text(json.dumps(self.state, indent=1))
-        out = REPO / "benchmarks" / "results" / "transfer_study.json"
-        out.write_text(json.dumps({"machine": machine(), "units": self.state}, indent=1))
+        self.results_path.write_text(json.dumps({"machine": machine(), "units": self.state}, indent=1))
 
     def demos(self, task: str, n: int = 100):  # noqa: ANN201 - DemoSet
         path = self.work / "demos" / f"{task}-{n}.hdf5"
@@ -144,12 +169,14 @@ class Study:
             k: r[k] for k in ("success_rate", "ci95", "n_episodes", "successes", "mean_steps", "wall_time")
         }
 
-    def run(self, unit: Unit) -> None:
+    def run(self, unit: Unit, as_parent: bool = False) -> None:
         if unit.name in self.state and "final" in self.state[unit.name]:
-            print(f"{unit.name}: recorded, skipping")
-            return
+            if not as_parent or self.folder(unit.name).exists():
+                print(f"{unit.name}: recorded, skipping")
+                return
+            print(f"{unit.name}: recorded, but its policy is not here: training it again", flush=True)
         if unit.parent is not None:
-            self.run(UNITS[unit.parent])
+            self.run(UNITS[unit.parent], as_parent=True)
             policy = snapshot.load(self.folder(unit.parent))
         else:
             policy = SparseDiffusionPolicy(ModelConfig(**unit.model))
@@ -178,7 +205,7 @@ class Study:
         res = run_stage(
             policy,
             unit.stage,
-            {unit.task: self.demos(unit.task)},
+            {t: self.demos(t) for t in unit.task.split("+")},
             cfg,
             progress=progress,
             on_checkpoint=on_checkpoint,
@@ -192,13 +219,15 @@ class Study:
             "loss_history": res.train.history[:: max(1, len(res.train.history) // 40)],
             "val_history": res.train.val_history,
             "selected_step": res.train.selected_step,
-            "params": policy.param_counts(unit.task),
+            "params": policy.param_counts(unit.task.split("+")[0]),
         }
         snapshot.save(policy, self.folder(unit.name))
-        final = self.evaluate(self.folder(unit.name), unit.task, unit.episodes)
+        first, *others = unit.task.split("+")
+        final = self.evaluate(self.folder(unit.name), first, unit.episodes)
         rec["curve"].append({"step": unit.steps, **final})
         rec["final"] = final
         rec["old"] = {t: self.evaluate(self.folder(unit.name), t, unit.episodes) for t in unit.eval_old}
+        rec["also"] = {t: self.evaluate(self.folder(unit.name), t, unit.episodes) for t in others}
         rec["wall_s"] = round(time.perf_counter() - t0, 1)
         print(f"{unit.name}: {final['success_rate']:.2f} {final['ci95']} n={final['n_episodes']}", flush=True)
         self.save()
@@ -243,6 +272,7 @@ def table(state: dict[str, Any]) -> str:
             pts = ", ".join(f"{c['step']}: {_cell(c)}" for c in rec["curve"])
             curves.append(f"- {name}: {pts}")
         old += [f"- {t} after {name}: {_cell(r)}" for t, r in rec.get("old", {}).items()]
+        old += [f"- {t} in {name} (trained with it): {_cell(r)}" for t, r in rec.get("also", {}).items()]
     out = "\n".join(rows)
     if curves:
         out += "\n\nSuccess during training (EMA weights of that step):\n\n" + "\n".join(curves)

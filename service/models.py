@@ -26,6 +26,7 @@ from sqlalchemy import (
     MetaData,
     String,
     Text,
+    UniqueConstraint,
     event,
     false,
 )
@@ -232,6 +233,27 @@ class Evaluation(Base):
     results: Mapped[list[Any]] = mapped_column(JSON)  # per episode
     trace: Mapped[list[Any] | None] = mapped_column(JSON)  # routing trace of one episode
     summary: Mapped[dict[str, Any]] = mapped_column(JSON)  # the rest of EvalResult.to_dict()
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+
+
+class CurvePoint(Base):
+    """One point of a learn job's success curve (`eval_every`): the task being trained, evaluated in
+    simulation with the EMA weights of `step`, on the same seeds at every point. Stored as it is
+    measured, with the job; the stage it belongs to is the one that job registers (if it does)."""
+
+    __tablename__ = "curve_points"
+    __table_args__ = (UniqueConstraint("job_id", "step", name="uq_curve_job_step"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    job_id: Mapped[str] = mapped_column(JOB_ID, index=True)
+    task: Mapped[str] = mapped_column(TASK, index=True)
+    step: Mapped[int] = mapped_column(Integer)
+    total_steps: Mapped[int] = mapped_column(Integer)
+    episodes: Mapped[int] = mapped_column(Integer)
+    success_rate: Mapped[float] = mapped_column(Float)
+    ci_low: Mapped[float] = mapped_column(Float)
+    ci_high: Mapped[float] = mapped_column(Float)
+    seed: Mapped[int] = mapped_column(Integer)
+    wall_s: Mapped[float] = mapped_column(Float)  # the rollouts' time
     created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
 
 

@@ -142,9 +142,53 @@ class MatrixRow(BaseModel):
     cells: list[MatrixCell]
 
 
+class CurvePoint(BaseModel):
+    step: int = Field(description="training step of the evaluated (EMA) weights; 0 = before training")
+    success_rate: float
+    episodes: int
+    ci95: tuple[float, float] = Field(description="Wilson 95% interval")
+
+
+class StageCurve(BaseModel):
+    task: str
+    stage_index: int = Field(description="1-based index of the stage that trained the task")
+    job_id: str
+    version: int | None = Field(description="the version the stage registered (None: not registered)")
+    total_steps: int | None
+    points: list[CurvePoint] = Field(description="in step order, evaluated on the same seeds at every point")
+
+
+class TaskMetricsView(BaseModel):
+    task: str
+    stage_index: int = Field(description="1-based index of the stage that trained the task's current version")
+    fwt: float | None = Field(description="forward transfer: mean of the best-clamped curve (None: no curve)")
+    nbt: float | None = Field(
+        description="negative backward transfer against the registered version's own success after "
+        "its stage (None: last task, or nothing measured)"
+    )
+    nbt_libero: float | None = Field(description="LIBERO's NBT: against the max over the curve")
+    auc: float | None = Field(description="area under the success curve: (FWT + later successes) / (K - k + 1)")
+    best: float | None = Field(description="c_kk: max over the stage's curve")
+    own: float | None = Field(description="the registered version's success right after its stage")
+    later_measured: int = Field(description="later stages with a measurement of this task")
+    later_stages: int = Field(description="K - k: stages after this task's own")
+
+
+class MetricsView(BaseModel):
+    tasks: list[TaskMetricsView] = Field(description="in stage order")
+    means: dict[str, float | None] = Field(description="fwt, nbt, nbt_libero, auc: means over tasks with a value")
+    counts: dict[str, int] = Field(description="tasks behind each mean")
+
+
 class ContinualView(BaseModel):
     tasks: list[str] = Field(description="columns, in the order they were first learned")
     rows: list[MatrixRow]
+    curves: list[StageCurve] = Field(
+        default_factory=list, description="success against training step of each stage's task (eval_every)"
+    )
+    metrics: MetricsView | None = Field(
+        default=None, description="LIBERO's FWT, NBT and AUC per task and their means (docs/continual_metrics.md)"
+    )
 
 
 class PoolStage(BaseModel):

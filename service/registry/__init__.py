@@ -38,6 +38,8 @@ Stages (what a learn worker calls, in this order)
     stage_of_job(job_id) -> RegisteredStage | None         what a job registered, if it did
     task_policy(task, version=None) -> (SparseDiffusionPolicy, version)   only that task's artifacts
     add_evaluation(job_id, task, version, result: EvalResult.to_dict()) -> dict
+    add_curve_point(job_id, task, step, total_steps, result, seed) -> dict   eval_every points
+    curve(job_id) -> [point, ...]                       a learn job's points, in step order
 
 Reads (the API)
     current_version, list_tasks, task_detail, set_alias, task_usage, export_bundle,
@@ -50,6 +52,7 @@ their sha256: nothing is built from them.
 
 from __future__ import annotations
 
+from service.registry.curves import CurvesMixin
 from service.registry.datasets import DatasetsMixin
 from service.registry.evaluations import EvaluationsMixin
 from service.registry.jobs import JobsMixin
@@ -69,7 +72,7 @@ from service.registry.types import (
 from service.registry.views import ViewsMixin
 
 
-class Registry(JobsMixin, DatasetsMixin, StagesMixin, EvaluationsMixin, ViewsMixin):
+class Registry(JobsMixin, DatasetsMixin, StagesMixin, EvaluationsMixin, CurvesMixin, ViewsMixin):
     """See the module docstring. `Registry(session_factory)` with a sqlalchemy sessionmaker."""
 
 
