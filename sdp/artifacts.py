@@ -21,6 +21,7 @@ from torch import Tensor
 
 import sdp
 from sdp.config import ModelConfig, TaskSpec
+from sdp.machine import platform_signature
 from sdp.moe import ExpertBank, Router
 from sdp.normalizer import Normalizer
 from sdp.policy import SparseDiffusionPolicy
@@ -252,7 +253,9 @@ def export_stage(
             TaskRecord(
                 ta,
                 usage,
-                make_artifact("router", golden, {"task": task, "golden": True}),
+                make_artifact(
+                    "router", golden, {"task": task, "golden": True, "platform": platform_signature()}
+                ),
                 policy.param_counts(task),
             )
         )

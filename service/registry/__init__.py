@@ -31,10 +31,12 @@ Stages (what a learn worker calls, in this order)
     build_policy_for_stage(task, mode, model_config=None) -> (SparseDiffusionPolicy, LibraryState)
     register_stage(job_id, outputs: StageOutputs, datasets: {task: dataset_sha},
                    parent_trunk: str | None) -> RegisteredStage
-        one transaction, idempotent by job id; afterwards every served task's golden actions are
-        recomputed from the registry and must be bit-identical, else GoldenMismatch and rollback.
-        Compute the golden actions (sdp.artifacts.export_stage) with the policy on the CPU: the
-        check runs on the CPU.
+        one transaction, idempotent by job id. First, outside it, every served task's actions
+        before and after the stage are computed on this machine and must be bit-identical, else
+        GoldenMismatch and nothing is written (service/registry/goldens.py). Stored goldens are a
+        record with their platform signature (sdp.machine): a difference under another signature
+        is reported as a number, under this one it blocks. Compute the golden actions
+        (sdp.artifacts.export_stage) with the policy on the CPU, in the registering process.
     stage_of_job(job_id) -> RegisteredStage | None         what a job registered, if it did
     task_policy(task, version=None) -> (SparseDiffusionPolicy, version)   only that task's artifacts
     add_evaluation(job_id, task, version, result: EvalResult.to_dict()) -> dict

@@ -1,25 +1,24 @@
 """Stages: expert-id allocation, what a stage builds on, and registering what it made.
 
-`register_stage` is one transaction, idempotent by job id. Before it commits, every task's served
-version and every new version (served, or not because its task's alias is pinned) is assembled
-from the registry, from only its own artifacts, and its golden actions are recomputed; any
-difference rolls everything back.
+`register_stage` first checks the stage on this machine, reading only (service.registry.goldens:
+every served task's actions before and after the stage, bit for bit, and the stored goldens as a
+record with their platform signature); a stage that fails it registers nothing. Then it writes
+everything in one transaction, idempotent by job id, while the versions it checked are still the
+ones served (else it checks again).
 """
 
 from __future__ import annotations
 
-import math
+import dataclasses
 from typing import Any
 
-import torch
 from sqlalchemy import func, select, tuple_
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.orm import Session
 
-from sdp.artifacts import Artifact, StageOutputs, build_policy, golden_tensors, sha256
+from sdp.artifacts import Artifact, StageOutputs, build_policy, sha256
 from sdp.config import ModelConfig
 from sdp.policy import SparseDiffusionPolicy
-from sdp.usage import GOLDEN_SEED
 from service.models import (
     Alias,
     Blob,
@@ -31,7 +30,7 @@ from service.models import (
     StageRecord,
     Task,
 )
-from service.registry import loading
+from service.registry import goldens, loading
 from service.registry.base import RegistryBase
 from service.registry.types import (
     STAGE_KINDS,
@@ -101,16 +100,41 @@ def _counter(session: Session) -> ExpertIdCounter:
     return row
 
 
-def recompute_golden(session: Session, task: str, version: int) -> dict[str, Any]:
-    """Assemble (task, version) from the registry and compare its golden actions bit for bit."""
-    rv, cfg, trunk, experts, ta, golden = loading.load_task(session, task, version)
-    policy = build_policy(cfg, trunk, experts, [ta])
-    obs, want = golden_tensors(golden)
-    got = policy.predict_action(obs, task, generator=torch.Generator().manual_seed(GOLDEN_SEED))
-    same_shape = got.shape == want.shape
-    equal = same_shape and torch.equal(got, want)
-    diff = float((got - want).abs().max()) if same_shape else math.inf
-    return {"task": task, "version": version, "equal": bool(equal), "max_abs_diff": diff}
+class _Stale(Exception):
+    """The served versions changed between the check and the write: check again."""
+
+
+def _validate(out: StageOutputs, parent_trunk: str | None) -> None:
+    """What can be refused without the database."""
+    if out.stage not in STAGE_KINDS:
+        raise InvalidInput(f"stage must be one of {STAGE_KINDS}, got {out.stage!r}", field="stage")
+    if not out.tasks:
+        raise InvalidInput("a stage registers at least one task", field="tasks")
+    arts = [out.trunk, *out.experts]
+    for rec in out.tasks:
+        arts += [*rec.artifacts.all(), rec.golden]
+    for art in arts:
+        _check_bytes(art)
+    if out.stage not in TRUNK_STAGES and parent_trunk and out.trunk.sha256 != parent_trunk:
+        raise InvalidInput(
+            f"a {out.stage} stage keeps the trunk frozen, but its trunk {out.trunk.sha256[:12]} is not "
+            f"the parent {parent_trunk[:12]}",
+            field="trunk",
+        )
+
+
+def _next_versions(s: Session, out: StageOutputs) -> dict[str, int]:
+    """The version each of the stage's tasks gets when it registers now."""
+    got = {}
+    for rec in out.tasks:
+        name = rec.artifacts.spec.name
+        top = s.scalar(select(func.max(RouterVersion.version)).where(RouterVersion.task == name))
+        got[name] = (top or 0) + 1
+    return got
+
+
+def _served(s: Session) -> set[tuple[str, int]]:
+    return {(rv.task, rv.version) for rv in loading.current_versions(s)}
 
 
 class StagesMixin(RegistryBase):
@@ -206,41 +230,54 @@ class StagesMixin(RegistryBase):
         """Register everything a stage made, in one transaction; idempotent by job id (a second call
         returns the first record and writes nothing). `datasets` maps task -> dataset sha256;
         `parent_trunk` is LibraryState.parent_trunk (None for a base stage). Raises GoldenMismatch
-        (and registers nothing) if any task's golden actions change."""
+        (and registers nothing) if any task's actions change on this machine (goldens.check_stage).
+        The stage's goldens are taken as computed by this process, unless they carry a signature."""
+        datasets = dict(datasets or {})
 
         def existing() -> RegisteredStage | None:
             return self.stage_of_job(job_id)
 
         def register() -> RegisteredStage:
+            done = existing()
+            if done is not None:
+                return done
+            _validate(outputs, parent_trunk)
+            with self._read() as s:  # the check reads, then computes: no write lock is held
+                versions = _next_versions(s, outputs)
+                check, served = goldens.check_stage(s, outputs, versions)
+            check = json_safe(check)
+            if not check["ok"]:
+                bad = [f"{c['task']} v{c['version']}" for c in check["tasks"] if not c["equal"]]
+                raise GoldenMismatch(
+                    f"golden actions changed for {', '.join(bad)}: nothing registered", check
+                )
             with self._write() as s:
                 st = s.scalar(select(StageRecord).where(StageRecord.job_id == job_id))
                 if st is not None:
                     return registered_stage(st)
-                return self._register(s, job_id, outputs, dict(datasets or {}), parent_trunk)
+                if _served(s) != served or _next_versions(s, outputs) != versions:
+                    raise _Stale()
+                return self._register(s, job_id, outputs, datasets, parent_trunk, check)
 
-        return self._retry(register, existing)
+        for _ in range(4):
+            try:
+                return self._retry(register, existing)
+            except _Stale:
+                continue
+        raise Conflict("other stages kept registering while this one was checked; retry it", field="job_id")
 
     def _register(
-        self, s: Session, job_id: str, out: StageOutputs, datasets: dict[str, str], parent_trunk: str | None
+        self,
+        s: Session,
+        job_id: str,
+        out: StageOutputs,
+        datasets: dict[str, str],
+        parent_trunk: str | None,
+        check: dict[str, Any],
     ) -> RegisteredStage:
-        if out.stage not in STAGE_KINDS:
-            raise InvalidInput(f"stage must be one of {STAGE_KINDS}, got {out.stage!r}", field="stage")
-        if not out.tasks:
-            raise InvalidInput("a stage registers at least one task", field="tasks")
-        arts = [out.trunk, *out.experts]
-        for rec in out.tasks:
-            arts += [*rec.artifacts.all(), rec.golden]
-        for art in arts:
-            _check_bytes(art)
         trunk_sha = out.trunk.sha256
         if out.stage not in TRUNK_STAGES:
             parent = parent_trunk or trunk_sha
-            if trunk_sha != parent:
-                raise InvalidInput(
-                    f"a {out.stage} stage keeps the trunk frozen, but its trunk {trunk_sha[:12]} is not "
-                    f"the parent {parent[:12]}",
-                    field="trunk",
-                )
             if s.get(Blob, parent) is None:
                 raise NotFound(f"parent trunk {parent[:12]} is not in the registry", field="parent_trunk")
 
@@ -263,21 +300,7 @@ class StagesMixin(RegistryBase):
         versions: dict[str, int] = {}
         for rec in out.tasks:
             versions[rec.artifacts.spec.name] = self._add_version(s, job_id, out, rec, trunk_sha, datasets)
-        s.flush()
-
-        checks = []
-        for rv in loading.current_versions(s):
-            check = recompute_golden(s, rv.task, rv.version)
-            check["new"] = versions.get(rv.task) == rv.version
-            checks.append(check)
-        for task, version in versions.items():  # a new version that a pinned alias does not serve
-            if not any(c["task"] == task and c["version"] == version for c in checks):
-                checks.append({**recompute_golden(s, task, version), "new": True})
-        result = {"ok": all(c["equal"] for c in checks), "tasks": checks}
-        if not result["ok"]:
-            bad = [f"{c['task']} v{c['version']}" for c in checks if not c["equal"]]
-            raise GoldenMismatch(f"golden actions changed for {', '.join(bad)}: nothing registered", result)
-        stage.tasks, stage.experts, stage.golden_check = versions, new_ids, result
+        stage.tasks, stage.experts, stage.golden_check = versions, new_ids, check
         s.flush()
         return registered_stage(stage)
 
@@ -348,8 +371,10 @@ class StagesMixin(RegistryBase):
         task = s.scalar(select(Task).where(Task.name == spec.name).with_for_update())
         assert task is not None
         task.env, task.obs_dims, task.action_dim = spec.env, spec.obs_dims, spec.action_dim
-        for art in [*ta.all(), rec.golden]:
+        for art in ta.all():
             _add_blob(s, art, job_id)
+        where = goldens.golden_platform(rec.golden, new=True)
+        _add_blob(s, dataclasses.replace(rec.golden, meta={**rec.golden.meta, "platform": where}), job_id)
         top = s.scalar(select(func.max(RouterVersion.version)).where(RouterVersion.task == spec.name))
         version = (top or 0) + 1
         candidates = [[int(i) for i in layer] for layer in ta.candidates]

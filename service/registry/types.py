@@ -138,7 +138,10 @@ class RegisteredStage:
     parent_trunk_sha: str | None
     tasks: dict[str, int]  # task -> the version this stage registered
     experts: list[int]  # the stage's new expert ids (the same in every layer)
-    golden_check: dict[str, Any]  # {"ok", "tasks": [{"task", "version", "new", "equal", "max_abs_diff"}]}
+    # {"ok", "platform", "cross_platform_max_abs_diff", "tasks": [{"task", "version", "new", "equal",
+    #  "before_after_equal", "max_abs_diff", "stored": {"equal", "max_abs_diff", "platform",
+    #  "same_platform"}}]} (service/registry/goldens.py)
+    golden_check: dict[str, Any]
     created_at: datetime
 
 
