@@ -24,6 +24,45 @@ from torch import Tensor, nn
 from sdp.nn import addmm_rows, rows_matmul
 
 
+def select_expert_matmul(
+    device_type: str,
+    dtype: torch.dtype,
+    autocast_dtype: torch.dtype | None = None,
+    capability: tuple[int, int] | None = None,
+) -> tuple[torch.dtype, bool]:
+    """(the dtype the experts of a training step compute in, whether F.grouped_mm runs them).
+
+    - CPU: the input dtype, through grouped_mm, as always (bit for bit the same numbers). autocast
+      does not cover grouped_mm, and bf16 grouped_mm on CPU trained 2.3x slower
+      (benchmarks/train_throughput.py), so CPU autocast is ignored here.
+    - CUDA: grouped_mm's kernel takes bf16 only, on SM 9.x and 10.x. Under bf16 autocast the experts
+      run there. Any other dtype (fp32 training: TrainConfig.bf16=False; fp16 autocast) or another
+      GPU runs `group_mm`'s fallback instead: one matmul per expert group, in that dtype.
+    `autocast_dtype` is the active autocast dtype (None: autocast off); `capability` the GPU's.
+    """
+    if device_type != "cuda":
+        return dtype, True
+    want = autocast_dtype if autocast_dtype is not None else dtype
+    return want, want == torch.bfloat16 and capability is not None and capability[0] in (9, 10)
+
+
+def expert_matmul(device: torch.device, dtype: torch.dtype) -> tuple[torch.dtype, bool]:
+    """select_expert_matmul for the current device and autocast state."""
+    if device.type != "cuda":
+        return select_expert_matmul(device.type, dtype)
+    autocast = torch.get_autocast_dtype("cuda") if torch.is_autocast_enabled("cuda") else None
+    return select_expert_matmul("cuda", dtype, autocast, torch.cuda.get_device_capability(device))
+
+
+def group_mm(a: Tensor, w: Tensor, offs: Tensor, ends: list[int], grouped: bool) -> Tensor:
+    """a (rows, k) grouped by expert, w (E, k, n) -> (rows, n). `offs` (E,) int32 group ends on the
+    device, for F.grouped_mm; `ends` the same ends on the host, for the fallback (grouped=False)."""
+    if grouped:
+        return F.grouped_mm(a, w, offs=offs)
+    starts = [0, *ends[:-1]]
+    return torch.cat([a[s:e] @ w[g] for g, (s, e) in enumerate(zip(starts, ends))])  # (rows, n)
+
+
 class ExpertBank(nn.Module):
     """The experts one stage added to one layer, stacked: w1 (E, d, h), w2 (E, h, d)."""
 
@@ -249,23 +288,21 @@ class MoELayer(nn.Module):
         src = torch.full((total,), N, dtype=torch.long, device=xf.device)  # N = the zero row
         src[dest] = order // K  # token feeding each buffer row
         buf = torch.cat([xf, xf.new_zeros(1, d)]).index_select(0, src)  # (total, d)
-        dev = xf.device.type
-        # grouped_mm is not covered by autocast. On CUDA run the experts in the autocast dtype too; on
-        # CPU bf16 grouped_mm made training 2.3x slower (benchmarks/train_throughput.py), so fp32.
-        dt = torch.get_autocast_dtype(dev) if dev == "cuda" and torch.is_autocast_enabled(dev) else xf.dtype
+        dt, grouped = expert_matmul(xf.device, xf.dtype)
         buf = buf.to(dt)
+        ends = pad_end.tolist() if not grouped else []  # the fallback slices groups on the host
         outs = []
         for bi, c0, c1 in self._plan(task):
             bank = self.banks[bi]
             r0 = int(pad_end[c0 - 1]) if c0 > 0 else 0
             r1 = int(pad_end[c1 - 1])
             offs = (pad_end[c0:c1] - r0).to(torch.int32)  # (E_bank,) group ends within the segment
+            seg_ends = [e - r0 for e in ends[c0:c1]]
             rows = torch.repeat_interleave(torch.arange(c1 - c0, device=xf.device), padded[c0:c1])
             seg = buf[r0:r1]
-            hdn = F.grouped_mm(seg, bank.w1.to(dt), offs=offs) + bank.b1.index_select(0, rows).to(
-                dt
-            )  # (rows, h)
-            hdn = F.grouped_mm(F.gelu(hdn), bank.w2.to(dt), offs=offs)  # (rows, d)
+            hdn = group_mm(seg, bank.w1.to(dt), offs, seg_ends, grouped)  # (rows, h)
+            hdn = hdn + bank.b1.index_select(0, rows).to(dt)
+            hdn = group_mm(F.gelu(hdn), bank.w2.to(dt), offs, seg_ends, grouped)  # (rows, d)
             outs.append(hdn.to(xf.dtype) + bank.b2.index_select(0, rows))
         out = outs[0] if len(outs) == 1 else torch.cat(outs)  # (total, d)
         COUNTER.tokens += N
