@@ -151,8 +151,11 @@ class Client:
         obs_keys: list[str] | None = None,
         env: str | None = None,
         evaluate_episodes: int | None = None,
+        eval_every: int | None = None,
+        eval_episodes: int | None = None,
     ) -> dict[str, Any]:
-        """Queue a learning stage for `task`. `dataset` is a local HDF5 path (uploaded first) or the
+        """Queue a learning stage for `task`. `eval_every` (steps) records the stage's success curve,
+        `eval_episodes` per point. `dataset` is a local HDF5 path (uploaded first) or the
         id of an uploaded dataset. `mode`: auto (base on an empty registry, else continual),
         continual, or transfer (router only). Returns {"job_id", "status", ...}; with a local file
         the upload's answer is under "dataset"."""
@@ -170,6 +173,8 @@ class Client:
             "steps": steps,
             "evaluate_episodes": evaluate_episodes,
         }
+        if eval_every is not None:  # only sent when asked for, so older servers keep working
+            body.update(eval_every=eval_every, eval_episodes=eval_episodes)
         job = self._json("POST", f"/tasks/{_seg(task)}/learn", json=body)
         if upload is not None:
             job.setdefault("dataset", upload)

@@ -70,6 +70,7 @@ def run_stage(
     progress: Callable[[Progress], None] | None = None,
     should_cancel: Callable[[], bool] | None = None,
     on_checkpoint: Checkpoint | None = None,
+    checkpoint_every: int = 0,
     with_mi: bool | None = None,
     warm_start: bool = True,
     encoder_hidden: int | None = None,
@@ -83,6 +84,9 @@ def run_stage(
     transfer only) the task gets its own LayerNorm scales and shifts (see sdp/denoiser.py).
     `encoder_hidden` > 0 adds a residual MLP to the new task's observation encoder (default:
     TRANSFER_ENCODER_HIDDEN for transfer, none otherwise).
+
+    `on_checkpoint(step, policy)` runs with the EMA weights at every validation point, and with
+    `checkpoint_every` > 0 also at step 0 and every that many steps (sdp.train.train).
 
     On an exception (including sdp.train.Cancelled) the caller should discard `policy`: it is
     half-trained, and nothing has been registered anywhere.
@@ -126,6 +130,7 @@ def run_stage(
         val_datasets=val_sets,
         on_checkpoint=on_checkpoint,
         with_mi=with_mi,
+        checkpoint_every=checkpoint_every,
     )
     # Statistics, golden actions and artifacts are made on the CPU, where the registry re-checks the
     # golden actions and where serving runs: GPU kernels would not reproduce them bit for bit.

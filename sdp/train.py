@@ -164,11 +164,14 @@ def train(
     val_datasets: dict[str, WindowDataset] | None = None,
     on_checkpoint: Checkpoint | None = None,
     with_mi: bool = True,
+    checkpoint_every: int = 0,
 ) -> TrainResult:
     """Train the policy's trainable parameters on `datasets` (task -> windows).
 
-    Every `cfg.val_every` steps and at the end, the EMA weights are swapped in, the validation loss is
-    recorded and `on_checkpoint(step, policy)` is called (e.g. to run rollouts). The policy ends with
+    Every `cfg.val_every` steps, every `checkpoint_every` steps (if > 0: then also at step 0, before
+    any training) and at the end, the EMA weights are swapped in, the validation loss is recorded and
+    `on_checkpoint(step, policy)` is called (e.g. to run rollouts: their time is kept out of the
+    reported throughput). The policy ends with
     the EMA weights of the last step, or with `cfg.select="best_val"` those of the lowest mean
     validation loss. `with_mi=False` trains on the BC loss alone (transfer stages do).
     """
@@ -195,7 +198,11 @@ def train(
     ema = EMA(params, cfg.ema_decay) if cfg.ema_decay > 0 else None
     checkpoints = _Checkpoints(policy, params, ema, cfg, val_datasets, on_checkpoint)
     history: list[tuple[int, float]] = []
+    if checkpoint_every < 0:
+        raise ValueError(f"checkpoint_every must be >= 0, got {checkpoint_every}")
     t0 = time.perf_counter()
+    if checkpoint_every:
+        checkpoints(0)
     window_loss, window_n, parts = 0.0, 0, {}
     last = float("nan")
     for step in range(steps):
@@ -237,7 +244,8 @@ def train(
                     )
                 )
             window_loss, window_n = 0.0, 0
-        if cfg.val_every and done % cfg.val_every == 0 and done < steps:
+        due = any(n and done % n == 0 for n in (cfg.val_every, checkpoint_every))
+        if due and done < steps:
             checkpoints(done)
     wall = time.perf_counter() - t0 - checkpoints.wall_s
     selected, val = checkpoints.finish(steps)

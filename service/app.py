@@ -18,7 +18,7 @@ from fastapi import FastAPI
 
 import sdp
 from service import openapi
-from service.api import datasets, experts, health, jobs, policy, tasks
+from service.api import continual, datasets, experts, health, jobs, policy, tasks
 from service.db import make_engine, make_session_factory, read_session
 from service.errors import install_error_handlers
 from service.limits import ActBodyLimit
@@ -78,7 +78,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     install_error_handlers(app)
     app.add_middleware(ActBodyLimit, limit=settings.max_act_body_bytes)
     app.add_middleware(MetricsMiddleware, metrics=app.state.metrics)  # outermost: it counts the 413s
-    routers = [m.router for m in (datasets, tasks, policy, experts, jobs, health)]
+    routers = [m.router for m in (datasets, tasks, policy, experts, jobs, continual, health)]
     # GET /dashboard belongs to the dashboard module, when it exists (written separately)
     if importlib.util.find_spec("service.api.dashboard") is not None:
         routers.append(importlib.import_module("service.api.dashboard").router)

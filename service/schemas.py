@@ -8,6 +8,8 @@ from typing import Any, Literal, Union, get_args, get_origin
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
 
+from service.dashboard.schemas import StageCurve, TaskMetricsView
+
 SHA_EXAMPLE = "9f2c4e0a7d1b3c5e6f8091a2b3c4d5e6f708192a3b4c5d6e7f8091a2b3c4d5e6f"
 JOB_EXAMPLE = "3f2b8c1e-6a4d-4f0e-9b7a-2c5d8e1f0a3b"
 OBS_KEYS_EXAMPLE = {"object": 10, "robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2}
@@ -127,6 +129,29 @@ class LearnRequest(Request):
         description="Simulation episodes to evaluate after training; null or 0: none.",
         examples=[20],
     )
+    eval_every: int | None = Field(
+        default=None,
+        ge=1,
+        le=1_000_000,
+        description="Evaluate the task being trained in simulation at step 0, every this many steps and at the "
+        "end, with the EMA weights of that step and the same seeds at every point: the stage's success curve "
+        "(GET /continual, GET /tasks/{name}). Null: no curve. Training pauses for the rollouts.",
+        examples=[500],
+    )
+    eval_episodes: int | None = Field(
+        default=None,
+        ge=1,
+        le=1000,
+        description="Episodes per point of the curve; null: 10.",
+        examples=[20],
+    )
+    eval_max_steps: int | None = Field(
+        default=None,
+        ge=1,
+        le=100_000,
+        description="Step cap of each curve episode; null: the task's own (e.g. 400 for can).",
+        examples=[400],
+    )
 
 
 class JobAccepted(BaseModel):
@@ -211,6 +236,14 @@ class TaskDetail(BaseModel):
     params: ParamsOut = Field(description="Parameter counts of the current version.")
     evaluations: list[EvaluationOut] = Field(description="Evaluations of any version, newest first.")
     created_at: datetime = Field(description="When the task was first registered (UTC).")
+    curve: StageCurve | None = Field(
+        default=None,
+        description="Success against training step of the stage that trained the current version "
+        "(learn with eval_every); null if none was recorded.",
+    )
+    metrics: TaskMetricsView | None = Field(
+        default=None, description="This task's LIBERO FWT, NBT and AUC (see GET /continual)."
+    )
 
 
 class AliasRequest(Request):

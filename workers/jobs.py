@@ -11,7 +11,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from typing import Any
 
 from celery.exceptions import SoftTimeLimitExceeded
@@ -23,6 +23,8 @@ from sdp.pipeline import run_stage
 from sdp.sim.evaluate import evaluate as run_rollouts
 from sdp.train import Cancelled
 from service.registry import JobInfo, NotFound, RegistryError
+from workers.children import children_allowed
+from workers.curve import CurveRecorder
 from workers.runtime import (
     DatabaseUnavailable,
     Monitor,
@@ -138,6 +140,21 @@ def learn(rt: Runtime, job: JobInfo, monitor: Monitor, send: Send) -> dict[str, 
     n_new = {"base": policy.cfg.n_experts, "continual": policy.cfg.n_new_experts}.get(lib.mode, 0)
     ids = rt.retry(lambda: reg.allocate_expert_ids(job.id, n_new), "allocating expert ids") if n_new else []
     cfg = train_config(rt, p.get("steps"))
+    eval_every = int(p.get("eval_every") or 0)
+    curve = None
+    if eval_every:
+        env = p.get("env") or demos.env_args.get("env_name")
+        curve = CurveRecorder(
+            rt,
+            job.id,
+            monitor,
+            task,
+            env,
+            eval_every,
+            p.get("eval_episodes"),
+            cfg.steps,
+            max_steps=p.get("eval_max_steps"),
+        )
     monitor.write({"phase": "training", "step": 0, "total_steps": cfg.steps, "stage": lib.mode})
     t0 = time.perf_counter()
     stage = run_stage(
@@ -150,7 +167,10 @@ def learn(rt: Runtime, job: JobInfo, monitor: Monitor, send: Send) -> dict[str, 
         new_expert_ids=ids or None,
         progress=monitor.train_progress,
         should_cancel=monitor.should_cancel,
+        on_checkpoint=curve.hook if curve else None,
+        checkpoint_every=eval_every,
     )
+    points = curve.finish(stage.train.steps, policy) if curve else []
     if monitor.should_cancel():  # asked during the last step or the statistics: still nothing registered
         raise Cancelled(f"cancelled after training, before registration (step {stage.train.steps})")
     monitor.write({"phase": "registering"})
@@ -174,6 +194,8 @@ def learn(rt: Runtime, job: JobInfo, monitor: Monitor, send: Send) -> dict[str, 
         "samples_per_s": round(stage.train.samples_per_s, 2),
         "golden_check": record.golden_check,
     }
+    if points:
+        result["curve"] = points
     episodes = p.get("evaluate_episodes")
     if episodes:
         queue_evaluation(rt, job, result, int(episodes), send)
@@ -207,29 +229,6 @@ def queue_evaluation(rt: Runtime, job: JobInfo, result: dict[str, Any], episodes
 
 
 # -- evaluate: robosuite rollouts of one router version ---------------------------------------------
-@contextlib.contextmanager
-def children_allowed() -> Iterator[None]:
-    """Let this process start rollout processes (multiprocessing, spawn) inside a Celery prefork child.
-
-    billiard marks its pool children daemonic, and multiprocessing refuses children to a daemonic
-    process (so that none outlive it); their authkey is billiard's type, which multiprocessing's
-    pickler refuses to send to a spawned child. Both are swapped for the job's duration. The rollout
-    pool is closed before the job returns, and its processes exit when their parent dies (their task
-    pipe closes), so none outlives this process either."""
-    import multiprocessing.process
-
-    AuthenticationString = multiprocessing.process.AuthenticationString  # type: ignore[attr-defined]
-    config = multiprocessing.current_process()._config  # type: ignore[attr-defined]
-    saved = {k: config[k] for k in ("daemon", "authkey") if k in config}
-    config["daemon"] = False
-    if "authkey" in saved:
-        config["authkey"] = AuthenticationString(bytes(saved["authkey"]))
-    try:
-        yield
-    finally:
-        config.update(saved)
-
-
 def evaluate(rt: Runtime, job: JobInfo, monitor: Monitor, send: Send) -> dict[str, Any]:
     reg, p, task = rt.registry, job.params, job.task
     version = p.get("version")

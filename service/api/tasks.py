@@ -16,6 +16,7 @@ from fastapi.responses import Response
 from sdp.config import TASK_NAME_RE
 from sdp.data.types import DEFAULT_OBS_KEYS, canonical_obs_key
 from service.api import AUTH, responses
+from service.api.continual import task_record
 from service.deps import Authorized, QueueDep, ReadAuthorized, RegistryDep, SettingsDep
 from service.errors import ApiError
 from service.outages import RETRY_AFTER_S, first_line, is_db_outage
@@ -90,8 +91,9 @@ def list_tasks(registry: RegistryDep) -> list[dict[str, Any]]:
 
 @router.get("/{name}", summary="One task", response_model=TaskDetail, responses=responses(404, 422))
 def get_task(name: TaskName, registry: RegistryDep) -> dict[str, Any]:
-    """Observation keys and dims, history and action lengths, versions, parameter counts, evaluations."""
-    return registry.task_detail(name)
+    """Observation keys and dims, history and action lengths, versions, parameter counts, evaluations,
+    and the task's success curve and LIBERO metrics (see GET /continual)."""
+    return {**registry.task_detail(name), **task_record(registry, name)}
 
 
 @router.post(
@@ -141,6 +143,9 @@ def learn(
         "obs_keys": keys,
         "steps": body.steps,
         "evaluate_episodes": body.evaluate_episodes,
+        "eval_every": body.eval_every,
+        "eval_episodes": body.eval_episodes,
+        "eval_max_steps": body.eval_max_steps,
     }
     return queue_job(registry, queue, "transfer" if mode == "transfer" else "learn", name, params)
 

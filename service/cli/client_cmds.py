@@ -84,6 +84,22 @@ def learn(
             help="Simulation episodes to evaluate after training. Default: none.",
         ),
     ] = None,
+    eval_every: Annotated[
+        int | None,
+        typer.Option(
+            "--eval-every",
+            min=1,
+            show_default=False,
+            help="Record the stage's success curve: evaluate in simulation at step 0, every N steps and at "
+            "the end (training pauses for it). Default: no curve.",
+        ),
+    ] = None,
+    eval_episodes: Annotated[
+        int | None,
+        typer.Option(
+            "--eval-episodes", min=1, show_default=False, help="Episodes per curve point. Default: 10."
+        ),
+    ] = None,
     no_wait: Annotated[
         bool, typer.Option("--no-wait", help="Queue the job, print its id, and return at once.")
     ] = False,
@@ -101,7 +117,15 @@ def learn(
     keys = [k.strip() for k in obs_keys.split(",") if k.strip()] if obs_keys else None
     with api_errors(), make_client(url, token) as client:
         job = client.learn(
-            task, dataset, mode=mode, steps=steps, obs_keys=keys, env=env, evaluate_episodes=evaluate
+            task,
+            dataset,
+            mode=mode,
+            steps=steps,
+            obs_keys=keys,
+            env=env,
+            evaluate_episodes=evaluate,
+            eval_every=eval_every,
+            eval_episodes=eval_episodes,
         )
         up = job.get("dataset")
         if isinstance(up, dict):

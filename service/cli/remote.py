@@ -174,6 +174,14 @@ def _learn_fields(progress: dict[str, Any]) -> str:
         parts.append(f"loss {progress['loss']:.4f}")
     if progress.get("samples_per_s"):
         parts.append(f"{progress['samples_per_s']:,.0f} samples/s")
+    if progress.get("phase") == "evaluating" and progress.get("curve_step") is not None:
+        done = progress.get("episodes_done") or 0
+        parts.append(
+            f"curve @ step {progress['curve_step']}: episode {done}/{progress.get('total_episodes', '?')}"
+        )
+    elif progress.get("curve"):  # the latest point of the success curve
+        last = progress["curve"][-1]
+        parts.append(f"success {last['success_rate']:.2f} @ step {last['step']}")
     return "  ".join(parts)
 
 

@@ -8,6 +8,7 @@ from typing import Any
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from sdp.continual_metrics import TaskSeries, continual_metrics
 from service.dashboard import schemas as m
 from service.dashboard.queries import (
     EVAL_COLUMNS,
@@ -17,7 +18,7 @@ from service.dashboard.queries import (
     check_layer,
     stages,
 )
-from service.models import Evaluation, Expert
+from service.models import CurvePoint, Evaluation, Expert
 from service.registry.types import TRUNK_STAGES
 
 RARE_USAGE = 0.5  # flagged below half a uniform router's share, 1/(2 C): see `pool`
@@ -73,7 +74,73 @@ def continual(s: Session) -> m.ContinualView:
                 previous[task] = cell
             cells.append(cell)
         rows.append(m.MatrixRow(index=x.index, stage=x.ref(), tasks=sorted(x.tasks), cells=cells))
-    return m.ContinualView(tasks=columns, rows=rows)
+    curves = _curves(s, st)
+    return m.ContinualView(tasks=columns, rows=rows, curves=curves, metrics=_metrics(st, rows, curves))
+
+
+def _curves(s: Session, st: list[StageInfo]) -> list[m.StageCurve]:
+    """Each stage's success curve (its learn job's eval_every points), one per task it trained."""
+    by_job: dict[str, list[CurvePoint]] = defaultdict(list)
+    for p in s.scalars(select(CurvePoint).order_by(CurvePoint.step)):
+        by_job[p.job_id].append(p)
+    out = []
+    for x in st:
+        for task, version in sorted(x.tasks.items()):
+            pts = [p for p in by_job.get(x.job_id, []) if p.task == task]
+            if pts:
+                out.append(
+                    m.StageCurve(
+                        task=task,
+                        stage_index=x.index,
+                        job_id=x.job_id,
+                        version=version,
+                        total_steps=max(p.total_steps for p in pts),
+                        points=[
+                            m.CurvePoint(
+                                step=p.step,
+                                success_rate=p.success_rate,
+                                episodes=p.episodes,
+                                ci95=(p.ci_low, p.ci_high),
+                            )
+                            for p in pts
+                        ],
+                    )
+                )
+    return out
+
+
+def _metrics(st: list[StageInfo], rows: list[m.MatrixRow], curves: list[m.StageCurve]) -> m.MetricsView:
+    """LIBERO's FWT, NBT and AUC (sdp.continual_metrics) for the tasks in the order of the stages that
+    trained their current versions: the curve of that stage, the matrix cell right after it (`own`)
+    and the cells of every later stage."""
+    last: dict[str, int] = {}  # task -> index (0-based) of the stage that registered its current version
+    for i, x in enumerate(st):
+        for task in x.tasks:
+            last[task] = i
+    order = sorted(last, key=lambda t: (last[t], t))
+    curve_of = {(c.task, c.stage_index): c for c in curves}
+    series: list[TaskSeries] = []
+    stage_of: dict[str, int] = {}
+    for task in order:
+        i = last[task]
+        cell = {c.task: c for c in rows[i].cells}[task]
+        later = [next(c for c in r.cells if c.task == task).success_rate for r in rows[i + 1 :]]
+        c = curve_of.get((task, st[i].index))
+        series.append(
+            TaskSeries(
+                task,
+                curve=[p.success_rate for p in c.points] if c else [],
+                own=cell.success_rate,
+                later=later,
+            )
+        )
+        stage_of[task] = st[i].index
+    got = continual_metrics(series)
+    return m.MetricsView(
+        tasks=[m.TaskMetricsView(stage_index=stage_of[t.task], **t.to_dict()) for t in got.tasks],
+        means=got.means,
+        counts=got.counts,
+    )
 
 
 # -- expert pool -----------------------------------------------------------------------------------

@@ -16,8 +16,8 @@ class StageRef(BaseModel):
     """The stage (and job) that made something."""
 
     kind: str = Field(description="base | continual | transfer | multitask | fft")
-    job_id: str
-    created_at: datetime
+    job_id: str = Field(description="the learn job that registered the stage")
+    created_at: datetime = Field(description="when the stage was registered (UTC)")
 
 
 class EvalSummary(BaseModel):
@@ -122,44 +122,44 @@ class SkillsView(BaseModel):
 
 
 class MatrixCell(BaseModel):
-    task: str
+    task: str = Field(description="the column's task")
     version: int | None = Field(
         description="the task's latest version as of this stage (None: not learned yet)"
     )
-    evaluation_id: int | None
-    success_rate: float | None
-    episodes: int | None
-    ci95: tuple[float, float] | None
+    evaluation_id: int | None = Field(description="the evaluation shown (None: not evaluated)")
+    success_rate: float | None = Field(description="its success rate (None: not evaluated, not 0)")
+    episodes: int | None = Field(description="its episodes")
+    ci95: tuple[float, float] | None = Field(description="Wilson 95% interval of the success rate")
     evaluated_later: bool = Field(description="measured after the next stage (the same, unchanged version)")
     fell: bool = Field(description="lower than the row above")
     delta: float | None = Field(description="change from the row above, in rate units")
 
 
 class MatrixRow(BaseModel):
-    index: int
-    stage: StageRef
+    index: int = Field(description="1-based stage index")
+    stage: StageRef = Field(description="the stage after which this row is measured")
     tasks: list[str] = Field(description="tasks this stage taught")
-    cells: list[MatrixCell]
+    cells: list[MatrixCell] = Field(description="one per task (column)")
 
 
 class CurvePoint(BaseModel):
     step: int = Field(description="training step of the evaluated (EMA) weights; 0 = before training")
-    success_rate: float
-    episodes: int
+    success_rate: float = Field(description="successes / episodes")
+    episodes: int = Field(description="episodes rolled out at this point")
     ci95: tuple[float, float] = Field(description="Wilson 95% interval")
 
 
 class StageCurve(BaseModel):
-    task: str
+    task: str = Field(description="the task the stage trained")
     stage_index: int = Field(description="1-based index of the stage that trained the task")
-    job_id: str
+    job_id: str = Field(description="the learn job that measured it")
     version: int | None = Field(description="the version the stage registered (None: not registered)")
-    total_steps: int | None
+    total_steps: int | None = Field(description="the stage's training steps")
     points: list[CurvePoint] = Field(description="in step order, evaluated on the same seeds at every point")
 
 
 class TaskMetricsView(BaseModel):
-    task: str
+    task: str = Field(description="the task")
     stage_index: int = Field(description="1-based index of the stage that trained the task's current version")
     fwt: float | None = Field(description="forward transfer: mean of the best-clamped curve (None: no curve)")
     nbt: float | None = Field(
@@ -167,7 +167,9 @@ class TaskMetricsView(BaseModel):
         "its stage (None: last task, or nothing measured)"
     )
     nbt_libero: float | None = Field(description="LIBERO's NBT: against the max over the curve")
-    auc: float | None = Field(description="area under the success curve: (FWT + later successes) / (K - k + 1)")
+    auc: float | None = Field(
+        description="area under the success curve: (FWT + later successes) / (K - k + 1)"
+    )
     best: float | None = Field(description="c_kk: max over the stage's curve")
     own: float | None = Field(description="the registered version's success right after its stage")
     later_measured: int = Field(description="later stages with a measurement of this task")
@@ -176,18 +178,21 @@ class TaskMetricsView(BaseModel):
 
 class MetricsView(BaseModel):
     tasks: list[TaskMetricsView] = Field(description="in stage order")
-    means: dict[str, float | None] = Field(description="fwt, nbt, nbt_libero, auc: means over tasks with a value")
+    means: dict[str, float | None] = Field(
+        description="fwt, nbt, nbt_libero, auc: means over tasks with a value"
+    )
     counts: dict[str, int] = Field(description="tasks behind each mean")
 
 
 class ContinualView(BaseModel):
     tasks: list[str] = Field(description="columns, in the order they were first learned")
-    rows: list[MatrixRow]
+    rows: list[MatrixRow] = Field(description="the registry after each stage, in registration order")
     curves: list[StageCurve] = Field(
         default_factory=list, description="success against training step of each stage's task (eval_every)"
     )
     metrics: MetricsView | None = Field(
-        default=None, description="LIBERO's FWT, NBT and AUC per task and their means (docs/continual_metrics.md)"
+        default=None,
+        description="LIBERO's FWT, NBT and AUC per task and their means (docs/continual_metrics.md)",
     )
 
 

@@ -25,7 +25,7 @@ def weights(policy: SparseDiffusionPolicy) -> dict[str, torch.Tensor]:
     return {n: p.detach().clone() for n, p in policy.named_parameters()}
 
 
-def run(cfg: ModelConfig, **kw):
+def run(cfg: ModelConfig, checkpoint_every: int = 0, **kw):
     policy, ds, val = fresh(cfg)
     seen: list[tuple[int, dict[str, torch.Tensor]]] = []
     tc = TrainConfig(steps=20, batch_size=16, warmup_steps=2, progress_every=5, **kw)
@@ -35,6 +35,7 @@ def run(cfg: ModelConfig, **kw):
         tc,
         val_datasets={"a": val},
         on_checkpoint=lambda s, p: seen.append((s, weights(p))),
+        checkpoint_every=checkpoint_every,
     )
     return policy, res, seen
 
@@ -61,6 +62,20 @@ def test_best_val_keeps_the_weights_of_the_lowest_validation_loss(small_cfg: Mod
     assert res.selected_step == best and res.val_loss == {"a": losses[best]}
     kept = dict(seen)[best]
     assert all(torch.equal(kept[n], p) for n, p in weights(policy).items())
+
+
+def test_checkpoints_for_a_success_curve(small_cfg: ModelConfig) -> None:
+    """checkpoint_every: the hook also runs before any training (step 0, the starting weights) and
+    at its own multiples, merged with the validation points; training itself is unchanged."""
+    quiet, _, _ = run(small_cfg, val_every=0)
+    policy, res, seen = run(small_cfg, checkpoint_every=8, val_every=10)
+    assert [s for s, _ in seen] == [0, 8, 10, 16, 20]
+    assert [s for s, _ in res.val_history] == [0, 8, 10, 16, 20]
+    start, _, _ = fresh(small_cfg)
+    assert all(torch.equal(seen[0][1][n], p) for n, p in weights(start).items())
+    assert all(torch.equal(p, weights(quiet)[n]) for n, p in weights(policy).items())
+    with pytest.raises(ValueError, match="checkpoint_every"):
+        run(small_cfg, checkpoint_every=-1)
 
 
 def test_bad_validation_settings_are_refused() -> None:

@@ -31,7 +31,7 @@ import numpy as np
 from sqlalchemy.engine import make_url
 
 from sdp.data.robomimic import write_demos
-from sdp.data.synthetic import synthetic_demos
+from sdp.data.synthetic import OBS_DIMS, synthetic_demos
 from service.db import upgrade
 from service.queue import send_job
 from service.registry import JobInfo, Registry
@@ -68,14 +68,18 @@ def dataset_bytes(kind: int = 0, n_episodes: int = 6, length: int = 30, **kw: An
     return buf.getvalue()
 
 
-def lift_like_dataset(n_episodes: int = 4, length: int = 30) -> bytes:
-    """Synthetic demos with Lift's low-dim observation shapes (object is 10-d there) and Lift's
-    env_args, so that a policy trained on them can be rolled out in robosuite."""
-    demos = synthetic_demos(3, n_episodes, length)
+SIM_OBJECT_DIMS = {"Lift": 10, "PickPlaceCan": 14, "Stack": 23}  # robosuite 1.5.2's `object-state`
+
+
+def lift_like_dataset(n_episodes: int = 4, length: int = 30, env: str = "Lift", kind: int = 3) -> bytes:
+    """Synthetic demos with a robosuite env's low-dim observation shapes (object is 10-d in Lift)
+    and its env_args, so that a policy trained on them can be rolled out in robosuite."""
+    demos = synthetic_demos(kind, n_episodes, length)
+    pad = SIM_OBJECT_DIMS[env] - OBS_DIMS["object"]
     for ep in demos.episodes:
         obj = ep.obs["object"]
-        ep.obs["object"] = np.concatenate([obj, np.zeros((len(obj), 4), np.float32)], axis=1)
-    demos.env_args.update({"env_name": "Lift"})
+        ep.obs["object"] = np.concatenate([obj, np.zeros((len(obj), pad), np.float32)], axis=1)
+    demos.env_args.update({"env_name": env})
     buf = io.BytesIO()
     write_demos(buf, demos)
     return buf.getvalue()
