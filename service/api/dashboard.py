@@ -1,6 +1,7 @@
-"""The dashboard: `GET /dashboard` (HTML with server-rendered SVG charts), the JSON each view is built
-from (`GET /dashboard/api/...`), the views as HTML fragments (`GET /dashboard/views/{view}`, what the
-page's selectors fetch) and its two static files. Every endpoint is one read transaction of a few
+"""The dashboard: `GET /dashboard` (HTML: tables, notes and chart containers), the JSON each view is
+built from and its charts are drawn from (`GET /dashboard/api/...`), the views as HTML fragments
+(`GET /dashboard/views/{view}`, what the page's selectors fetch) and its static files: the page's
+scripts and the vendored Vega, Vega-Lite and vega-embed builds (scripts/vendor_js.sh). Every endpoint is one read transaction of a few
 column-only SELECTs (service/dashboard/queries.py): no blob, no policy, no torch."""
 
 from __future__ import annotations
@@ -28,7 +29,15 @@ log = logging.getLogger("sdp.service.dashboard")
 NO_CACHE = {"Cache-Control": "no-store"}
 router = APIRouter(prefix="/dashboard", tags=["dashboard"], dependencies=[ReadAuthorized])
 STATIC = FsPath(__file__).resolve().parent.parent / "static"
-STATIC_FILES = {"dashboard.css": "text/css", "dashboard.js": "text/javascript"}
+JS = "text/javascript"
+STATIC_FILES = {
+    "dashboard.css": "text/css",
+    "dashboard.js": JS,
+    "charts.js": JS,  # the Vega-Lite spec of each chart
+    "vega.min.js": JS,  # vendored, versions in service/static/vendor.txt
+    "vega-lite.min.js": JS,
+    "vega-embed.min.js": JS,
+}
 
 Layer = Annotated[int, Query(ge=0, le=1024, description="MoE layer.", examples=[0])]
 EvalId = Annotated[
@@ -135,8 +144,9 @@ def _view_model(s: Session, view: str, layer: int = 0, evaluation: int | None = 
 
 @router.get("", summary="The dashboard", response_class=HTMLResponse)
 def dashboard(registry: RegistryDep) -> HTMLResponse:
-    """Tasks, expert usage, skills over time, the continual success matrix, the expert pool and live
-    jobs, in one page (SVG rendered on the server; no external scripts)."""
+    """Tasks, expert usage, skills over time, the continual success matrix with its curves and
+    metrics, the expert pool and live jobs, in one page (charts drawn in the browser with the
+    vendored Vega-Lite from the JSON views; nothing fetched from elsewhere)."""
     sections: dict[str, str] = {}
     skills: m.SkillsView | None = None
     with read_session(registry.session_factory) as s:

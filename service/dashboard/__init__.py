@@ -2,6 +2,7 @@
 
 - `queries`, `library`, `jobs`: one read transaction per view, column-only SELECTs, returning the
   pydantic models of `schemas` (what `GET /dashboard/api/...` returns).
-- `svg`, `charts_usage`, `charts_time`, `charts_library`: dependency-free SVG built on the server.
-- `pages`: the HTML page and one fragment per view (service/templates, service/static).
+- `pages`: the HTML page and one fragment per view (service/templates); its charts are containers
+  that service/static/dashboard.js fills with Vega-Lite (specs in service/static/charts.js) from the
+  same JSON.
 """

@@ -1,21 +1,21 @@
 """HTML of the dashboard: the page shell and one fragment per view, built from the view models.
 
-The page is complete when it arrives (every view rendered on the server); the script in
-service/static/dashboard.js only swaps fragments (`GET /dashboard/views/{view}`) when a selector
-changes, and polls `GET /dashboard/api/jobs` to move the progress bars.
+Tables, notes, selectors and job cards arrive rendered; each chart is an empty container
+(`<div data-chart=NAME>`) that service/static/dashboard.js fills: it fetches the view's JSON
+(`GET /dashboard/api/{view}`, the same model this fragment was built from) and draws the chart with
+Vega-Lite from the spec in service/static/charts.js. The script also swaps fragments
+(`GET /dashboard/views/{view}`) when a selector changes, and polls `GET /dashboard/api/jobs` to move
+the progress bars.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from html import escape
 from pathlib import Path
 from string import Template
 
 from service.dashboard import schemas as m
-from service.dashboard.charts_library import growth_chart, matrix_chart, membership_chart, success_chart
-from service.dashboard.charts_time import loss_chart, skills_chart
-from service.dashboard.charts_usage import usage_html
-from service.dashboard.svg import esc, fmt, pct
 
 TEMPLATES = Path(__file__).resolve().parent.parent / "templates"
 VIEWS = ("tasks", "usage", "skills", "continual", "pool", "jobs")
@@ -27,6 +27,35 @@ TITLES = {
     "pool": "Expert pool",
     "jobs": "Jobs",
 }
+
+
+MISSING = "–"  # a value that was not measured: never shown as 0
+
+
+def esc(x: object) -> str:
+    return escape(str(x), quote=True)
+
+
+def fmt(x: float, digits: int = 3) -> str:
+    """A short number: 0.25, 1.5k, 2e-05."""
+    if x == 0:
+        return "0"
+    a = abs(x)
+    if a >= 1000:
+        return f"{x / 1000:.3g}k"
+    if a < 1e-3:
+        return f"{x:.0e}"
+    return f"{x:.{digits}g}"
+
+
+def pct(x: float | None, digits: int = 0) -> str:
+    return "—" if x is None else f"{100 * x:.{digits}f}%"
+
+
+def chart(name: str, label: str, **data: str) -> str:
+    """A chart's container: dashboard.js draws charts.js's spec `name` into it (data-* = its options)."""
+    attrs = "".join(f' data-{k}="{esc(v)}"' for k, v in data.items())
+    return f'<div class="vega" data-chart="{name}"{attrs} role="img" aria-label="{esc(label)}"></div>'
 
 
 def error_box(what: str, message: str) -> str:
@@ -89,7 +118,7 @@ def tasks_html(view: m.TasksView) -> str:
         "<th>trained in its stage</th><th>candidate experts per layer</th></tr></thead>"
         f"<tbody>{''.join(rows)}</tbody></table>"
     )
-    return f'{table}<figure class="wide">{success_chart(view)}</figure>'
+    return f'{table}<figure class="wide">{chart("success", "Success rate per task")}</figure>'
 
 
 def skills_html(view: m.SkillsView) -> str:
@@ -100,13 +129,99 @@ def skills_html(view: m.SkillsView) -> str:
         )
     if not view.steps:
         return empty(f"Evaluation #{view.evaluation.id} has no trace points for layer {view.layer}.")
-    return f'<figure class="wide">{skills_chart(view)}</figure>'
+    ev = view.evaluation
+    label = f"Router scores over an episode of task {ev.task}, layer {view.layer}"
+    return f'<figure class="wide">{chart("skills", label)}</figure>'
+
+
+def usage_html(view: m.UsageView) -> str:
+    if not view.rows:
+        return empty("No task has usage statistics yet: teach one with <code>sdp learn</code>.")
+    hists = "".join(
+        f'<figure class="small">'
+        f"{chart('histogram', f'Selection frequency of task {r.task}, layer {view.layer}', task=r.task)}"
+        "</figure>"
+        for r in view.rows
+    )
+    heat = chart("heatmap", f"Expert selection frequency per task, layer {view.layer}")
+    return (
+        f'<figure class="wide">{heat}</figure>'
+        f"<h3>Selection frequency per task (layer {esc(view.layer)})</h3>"
+        f'<p class="note">Bars: the share of the task\'s top-{esc(view.top_k)} router picks each '
+        "candidate expert received on the task's training windows, coloured by the stage that made "
+        "the expert. Dashed line: a uniform router.</p>"
+        f'<div class="multiples">{hists}</div>'
+    )
+
+
+MATRIX_NOTE = (
+    "Red outline and ▼n: success fell by n points vs the row above. new: the task that stage taught. "
+    "*: measured after a later stage (the same version: stages never change older tasks). A fall at "
+    "an unchanged version is evaluation noise (compare the 95% CIs)."
+)
+METRICS = (
+    (
+        "fwt",
+        "FWT",
+        "forward transfer: mean of the stage's success curve, clamped at its best point (higher is better)",
+    ),
+    (
+        "nbt",
+        "NBT",
+        "negative backward transfer: the served version's success after its stage minus its "
+        "success after each later stage, averaged (lower is better)",
+    ),
+    (
+        "nbt_libero",
+        "NBT (LIBERO)",
+        "as NBT, against the best point of the stage's curve, as LIBERO computes it",
+    ),
+    ("auc", "AUC", "area under the success curve: (FWT + later successes) / (K − k + 1) (higher is better)"),
+)
+
+
+def _metric(x: float | None, note: str = "") -> str:
+    if x is None:
+        return f'<td class="num missing" title="not measured">{MISSING}{note}</td>'
+    return f'<td class="num">{x:.2f}{note}</td>'
+
+
+def metrics_table(mv: m.MetricsView) -> str:
+    """LIBERO's FWT, NBT and AUC per task, and their means (with the number of tasks behind each);
+    a metric that was not measured is "–", never 0."""
+    head = "".join(f'<th title="{esc(tip)}">{esc(name)}</th>' for _, name, tip in METRICS)
+    rows = "".join(
+        f'<tr data-task="{esc(t.task)}"><th scope="row">{esc(t.task)}</th><td class="num">{t.stage_index}</td>'
+        + "".join(_metric(getattr(t, key)) for key, _, _ in METRICS)
+        + f'<td class="num">{t.later_measured} / {t.later_stages}</td></tr>'
+        for t in mv.tasks
+    )
+    means = "".join(
+        _metric(mv.means.get(key), f" <small>({mv.counts.get(key, 0)})</small>") for key, _, _ in METRICS
+    )
+    return (
+        '<table class="tasks metrics"><caption>Continual-learning metrics (LIBERO), per task in stage '
+        "order</caption><thead><tr><th>task</th><th>stage</th>"
+        f'{head}<th title="later stages with a measurement of the task, of those after its own">measured '
+        f"later</th></tr></thead><tbody>{rows}</tbody>"
+        f'<tfoot><tr class="mean"><th scope="row">mean <small>(tasks)</small></th><td></td>{means}<td></td></tr>'
+        "</tfoot></table>"
+    )
 
 
 def continual_html(view: m.ContinualView) -> str:
     if not view.rows:
         return empty("No stages registered yet.")
-    return f'<figure class="wide">{matrix_chart(view)}</figure>'
+    matrix = f"<figure>{chart('matrix', 'Continual success matrix')}</figure>"
+    metrics = metrics_table(view.metrics) if view.metrics and view.metrics.tasks else ""
+    if view.curves:
+        curves = f'<figure class="wide">{chart("curves", "Success during training of each stage")}</figure>'
+    else:
+        curves = empty(
+            "No success curves yet: a learn job with <code>eval_every</code> evaluates its task while it "
+            "trains, and each stage's curve shows here."
+        )
+    return f'<div class="beside">{matrix}{metrics}</div><p class="note">{MATRIX_NOTE}</p>{curves}'
 
 
 def pool_html(view: m.PoolView) -> str:
@@ -129,9 +244,10 @@ def pool_html(view: m.PoolView) -> str:
         )
     else:
         note = f'<p class="note">No rarely selected expert in layer {view.layer} ({rule}).</p>'
+    who = f"Which tasks can select and do select each expert, layer {view.layer}"
     return (
-        f'<div class="pair"><figure>{growth_chart(view)}</figure></div>'
-        f'<figure class="wide">{membership_chart(view)}</figure>{note}'
+        f'<div class="pair"><figure>{chart("growth", "Expert pool growth per stage")}</figure></div>'
+        f'<figure class="wide">{chart("membership", who)}</figure>{note}'
     )
 
 
@@ -148,7 +264,8 @@ def job_card(j: m.JobRow) -> str:
     meta = f'<span class="steps">{esc(steps)}</span> · loss <span class="loss">{loss}</span>'
     if active:
         meta += f' · ETA <span class="eta">{_duration(j.eta_s)}</span>'
-    curve = f'<figure class="loss">{loss_chart(j)}</figure>' if j.history or j.kind != "evaluate" else ""
+    loss_chart = chart("loss", f"Training loss of job {j.id[:8]}", job=j.id)
+    curve = f'<figure class="loss">{loss_chart}</figure>' if j.history or j.kind != "evaluate" else ""
     error = f'<pre class="job-error">{esc(j.error)}</pre>' if j.error else ""
     return (
         f'<div class="job" data-job="{esc(j.id)}" data-status="{esc(j.status)}" data-step="{j.step if j.step is not None else ""}">'

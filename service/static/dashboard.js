@@ -1,9 +1,14 @@
-// sdp-service dashboard: swaps server-rendered fragments when a selector changes, and polls the
-// jobs endpoint every second to move progress bars without a reload. No libraries.
+// sdp-service dashboard: draws each view's charts (Vega-Lite through vega-embed, specs in charts.js)
+// from the view's JSON (`GET /dashboard/api/{view}`), swaps server-rendered fragments (tables, notes,
+// chart containers) when a selector changes, and polls the jobs endpoint every second to move progress
+// bars without a reload.
 (function () {
   "use strict";
   var POLL_MS = 1000;
-  var CURVE_REFRESH_MS = 5000; // loss curves are re-rendered at most this often while jobs run
+  var CURVE_REFRESH_MS = 5000; // loss curves are re-drawn at most this often while jobs run
+  var VIEWS = ["tasks", "usage", "skills", "continual", "pool", "jobs"];
+  var EMBED = { mode: "vega-lite", renderer: "svg", actions: false, tooltip: { theme: "light" } };
+  var generation = {}; // view -> number of its latest load: an older answer is dropped
 
   function section(view) { return document.querySelector('section[data-view="' + view + '"]'); }
 
@@ -35,24 +40,66 @@
     return out.toString();
   }
 
+  function title(sec) { return sec.querySelector("h2").textContent.toLowerCase(); }
+
+  function fetchChecked(url, what, parse) {
+    return fetch(url).then(function (r) {
+      return r.text().then(function (t) {
+        if (!r.ok) throw new Error(errorText(what, r.status, t));
+        return parse ? JSON.parse(t) : t;
+      });
+    });
+  }
+
+  function message(e, what) {
+    return e.message.indexOf("Could not") === 0 ? e.message : "Could not load " + what + ": " + e.message;
+  }
+
+  function release(sec) {
+    sec.querySelectorAll("[data-chart]").forEach(function (el) { if (el.vegaResult) el.vegaResult.finalize(); });
+  }
+
+  function draw(view, gen) {
+    // the view's charts, from its JSON (one request for all of them)
+    var sec = section(view);
+    var els = sec ? sec.querySelectorAll("[data-chart]") : [];
+    if (!els.length) return Promise.resolve();
+    var q = params(view);
+    return fetchChecked("/dashboard/api/" + view + (q ? "?" + q : ""), title(sec) + " charts", true)
+      .then(function (data) {
+        if (generation[view] !== gen) return;
+        return Promise.all(Array.prototype.map.call(els, function (el) {
+          var spec = window.sdpCharts[el.dataset.chart](data, el.dataset);
+          if (!spec) { el.textContent = ""; return null; }
+          return vegaEmbed(el, spec, EMBED).then(function (result) {
+            el.vegaResult = result;
+            el.dataset.rendered = "true";
+          });
+        }));
+      })
+      .catch(function (e) {
+        els.forEach(function (el) { showError(el, message(e, title(sec) + " charts")); });
+      })
+      .finally(function () { if (generation[view] === gen) sec.dataset.drawnAt = String(Date.now()); });
+  }
+
   function load(view) {
     var sec = section(view);
     if (!sec) return Promise.resolve();
     var body = sec.querySelector(".body");
-    var title = sec.querySelector("h2").textContent.toLowerCase();
+    var gen = (generation[view] || 0) + 1;
+    generation[view] = gen;
     body.classList.add("loading");
     var q = params(view);
-    return fetch("/dashboard/views/" + view + (q ? "?" + q : ""), { headers: { Accept: "text/html" } })
-      .then(function (r) {
-        return r.text().then(function (t) {
-          if (!r.ok) throw new Error(errorText(title, r.status, t));
-          body.innerHTML = t;
-          sec.dataset.loadedAt = String(Date.now());
-        });
+    return fetchChecked("/dashboard/views/" + view + (q ? "?" + q : ""), title(sec))
+      .then(function (t) {
+        if (generation[view] !== gen) return;
+        release(sec);
+        body.innerHTML = t;
+        sec.dataset.loadedAt = String(Date.now());
+        return draw(view, gen);
       })
-      .catch(function (e) {
-        showError(body, e.message.indexOf("Could not") === 0 ? e.message : "Could not load " + title + ": " + e.message);
-      })
+      .catch(function (e) { if (generation[view] === gen) showError(body, message(e, title(sec))); })
       .finally(function () { body.classList.remove("loading"); });
   }
 
@@ -136,5 +183,6 @@
   }
 
   window.sdpDashboard = { load: load, refreshAll: refreshAll };
+  VIEWS.forEach(function (view) { generation[view] = 1; draw(view, 1); });
   window.setTimeout(poll, POLL_MS);
 })();

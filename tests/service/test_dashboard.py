@@ -1,9 +1,13 @@
 """Dashboard data and HTML without a browser, and the library the browser test shares: a base stage
 (task a) and a continual stage (task b), built with sdp directly; evaluations of both (a: before and
-after stage 2, b: with a routing trace from TaskPolicy.trace); a failed job and a running one."""
+after stage 2, b: with a routing trace from TaskPolicy.trace); each stage's success curve (3 points);
+a failed job and a running one. The charts are drawn in the browser from the JSON views (the browser
+test); here: the JSON they are drawn from, the containers the page holds for them, and the assets."""
 
 from __future__ import annotations
 
+import hashlib
+import re
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -14,6 +18,7 @@ from fastapi.testclient import TestClient
 from sdp.bundle import TaskPolicy
 from sdp.data.synthetic import synthetic_demos
 from sdp.sim.evaluate import EpisodeResult, EvalResult
+from service.api.dashboard import STATIC, STATIC_FILES
 from service.app import create_app
 from service.registry import Registry
 from service.settings import Settings
@@ -58,7 +63,14 @@ def eval_result(task: str, successes: int, n: int, trace: list[dict] | None = No
     return EvalResult(task, eps, seed, 400, 1, 0.5 * n, trace=trace).to_dict()
 
 
+# each stage's success curve while it trained: (step, successes of 20)
+CURVES = {"job-a": ("a", [(0, 0), (6, 10), (12, 18)]), "job-b": ("b", [(0, 2), (6, 12), (12, 14)])}
+
+
 def build_library(registry: Registry, stages: dict[str, StageBuilt]) -> Library:
+    for job, (task, points) in CURVES.items():
+        for step, successes in points:
+            registry.add_curve_point(job, task, step, 12, eval_result(task, successes, 20), seed=0)
     register_built(registry, "job-a", stages["a"])
     registry.add_evaluation("eval-a1", "a", 1, eval_result("a", 18, 20))
     register_built(registry, "job-b", stages["b"])
@@ -82,6 +94,17 @@ def build_library(registry: Registry, stages: dict[str, StageBuilt]) -> Library:
 # -- tests -----------------------------------------------------------------------------------------
 API = ("overview", "tasks", "usage", "skills", "continual", "pool", "jobs")
 VIEWS = ("overview", "tasks", "usage", "skills", "continual", "pool", "jobs")
+CHART_JS = STATIC / "charts.js"
+
+
+def charts(html: str) -> list[str]:
+    """The chart containers of a page or fragment, as `name` or `name:option`."""
+    out = []
+    for attrs in re.findall(r'<div class="vega" data-chart="([^"]+)"([^>]*)>', html):
+        name, rest = attrs
+        opt = re.search(r'data-(?:task|job)="([^"]+)"', rest)
+        out.append(f"{name}:{opt.group(1)}" if opt else name)
+    return out
 
 
 @pytest.fixture
@@ -116,14 +139,17 @@ def test_every_view_works_with_one_task(
     register_built(registry, "job-a", stage_outputs["a"])
     page = client.get("/dashboard").text
     assert "Could not load" not in page
-    assert page.count("<svg") >= 5  # success, heatmap, histogram, matrix, growth, membership
+    assert charts(page) == ["success", "heatmap", "histogram:a", "matrix", "growth", "membership"]
+    assert "No success curves yet" in page  # no curve points: no empty chart
     usage = client.get("/dashboard/api/usage", params={"layer": 1}).json()
     assert [r["task"] for r in usage["rows"]] == ["a"]
     assert abs(sum(c["frequency"] for c in usage["rows"][0]["cells"]) - 1) < 1e-5
     matrix = client.get("/dashboard/api/continual").json()
     assert matrix["tasks"] == ["a"] and len(matrix["rows"]) == 1
     assert matrix["rows"][0]["cells"][0]["success_rate"] is None  # not evaluated
-    assert "not evaluated" in client.get("/dashboard/views/continual").text
+    # no curve and no evaluation: every metric of a is missing ("–"), none is 0
+    row = re.search(r'<tr data-task="a">(.*?)</tr>', client.get("/dashboard/views/continual").text).group(1)
+    assert re.findall(r"<td[^>]*>(.*?)</td>", row) == ["1", "–", "–", "–", "–", "0 / 0"]
 
 
 def test_views_hold_the_registry(library: Library, client: TestClient) -> None:
@@ -138,8 +164,7 @@ def test_views_hold_the_registry(library: Library, client: TestClient) -> None:
     assert ids == [0, 1, 2, 3, 4, 5]
     rows = {r["task"]: {c["expert"] for c in r["cells"]} for r in usage["rows"]}
     assert rows == {"a": {0, 1, 2, 3}, "b": {0, 1, 2, 3, 4, 5}}  # a cannot select b's experts
-    heat = client.get("/dashboard/views/usage").text
-    assert heat.count('class="cell na"') == 2 and "cannot select expert 4" in heat
+    assert charts(client.get("/dashboard/views/usage").text) == ["heatmap", "histogram:a", "histogram:b"]
 
     skills = client.get("/dashboard/api/skills", params={"layer": 1}).json()
     assert skills["evaluation"]["id"] == library.trace_eval and skills["evaluation"]["task"] == "b"
@@ -155,7 +180,7 @@ def test_views_hold_the_registry(library: Library, client: TestClient) -> None:
     assert a1["success_rate"] == 0.9 and not a1["fell"] and b1["version"] is None
     assert a2["success_rate"] == 0.75 and a2["fell"] and abs(a2["delta"] + 0.15) < 1e-9
     assert b2["success_rate"] == 0.7 and not b2["fell"]
-    assert 'class="cell fell"' in client.get("/dashboard/views/continual").text
+    assert charts(client.get("/dashboard/views/continual").text) == ["matrix", "curves"]
 
     pool = client.get("/dashboard/api/pool").json()
     assert [s["pool"] for s in pool["stages"]] == [[4, 0], [4, 2]]
@@ -177,6 +202,38 @@ def test_views_hold_the_registry(library: Library, client: TestClient) -> None:
     assert running["id"] == library.running_job and running["fraction"] == 50 / 200
     assert [p["step"] for p in running["history"]] == [0, 10, 20, 30, 40, 50]
     assert failed["status"] == "failed" and "unstable" in failed["error"]
+    # a loss chart for the running job; none for the failed evaluation without a loss curve
+    assert charts(client.get("/dashboard/views/jobs").text) == [f"loss:{library.running_job}"]
+
+
+def test_continual_view_has_curves_and_metrics(library: Library, client: TestClient) -> None:
+    view = client.get("/dashboard/api/continual").json()
+    curves = {c["task"]: c for c in view["curves"]}
+    assert [(c["stage_index"], c["job_id"], c["version"]) for c in view["curves"]] == [
+        (1, "job-a", 1),
+        (2, "job-b", 1),
+    ]
+    a = curves["a"]["points"]
+    assert [(p["step"], p["success_rate"], p["episodes"]) for p in a] == [
+        (0, 0.0, 20),
+        (6, 0.5, 20),
+        (12, 0.9, 20),
+    ]
+    assert all(lo <= p["success_rate"] <= hi for p in a for lo, hi in [p["ci95"]])
+
+    metrics = {t["task"]: t for t in view["metrics"]["tasks"]}
+    assert metrics["a"]["fwt"] == pytest.approx((0 + 0.5 + 0.9) / 3)
+    assert metrics["a"]["nbt"] == pytest.approx(0.9 - 0.75)  # its success after stage 1, minus after 2
+    assert metrics["b"]["nbt"] is None and metrics["b"]["nbt_libero"] is None  # the last task
+
+    table = client.get("/dashboard/views/continual").text
+    table = table[table.index('<table class="tasks metrics">') :]
+    row_b = re.search(r'<tr data-task="b">(.*?)</tr>', table).group(1)
+    cells = re.findall(r"<td[^>]*>(.*?)</td>", row_b)
+    assert cells == ["2", f"{metrics['b']['fwt']:.2f}", "–", "–", f"{metrics['b']['auc']:.2f}", "0 / 0"]
+    assert "0.00" not in row_b  # missing is never shown as 0
+    mean = re.search(r'<tr class="mean">(.*?)</tr>', table).group(1)
+    assert f"{view['metrics']['means']['nbt']:.2f} <small>(1)</small>" in mean  # the mean of a's NBT only
 
 
 def test_errors_are_readable(library: Library, client: TestClient) -> None:
@@ -191,7 +248,42 @@ def test_errors_are_readable(library: Library, client: TestClient) -> None:
     assert client.get("/dashboard/views/nope").status_code == 422
     assert client.get("/dashboard/api/pool", params={"layer": -1}).status_code == 422
     assert client.get("/dashboard/static/../app.py").status_code == 404
-    assert client.get("/dashboard/static/dashboard.js").headers["content-type"].startswith("text/javascript")
+
+
+def test_assets_are_served_and_vendored_at_the_pinned_versions(client: TestClient) -> None:
+    """Every script the page loads is one of the dashboard's own assets (no CDN), each is served, and
+    the vendored builds are the versions and bytes scripts/vendor_js.sh recorded."""
+    page = client.get("/dashboard").text
+    scripts = re.findall(r'<script src="([^"]+)"', page)
+    assert sorted(scripts) == sorted(f"/dashboard/static/{n}" for n in STATIC_FILES if n.endswith(".js"))
+    assert not [u for u in re.findall(r'(?:src|href)="([^"]+)"', page) if "//" in u]  # nothing external
+    for name, media_type in STATIC_FILES.items():
+        r = client.get(f"/dashboard/static/{name}")
+        assert r.status_code == 200 and r.headers["content-type"].startswith(media_type), name
+    pinned = dict(line.split(" ", 1) for line in (STATIC / "vendor.txt").read_text().splitlines())
+    script = (STATIC.parents[1] / "scripts" / "vendor_js.sh").read_text()
+    for pkg, var in (("vega", "VEGA"), ("vega-lite", "VEGA_LITE"), ("vega-embed", "VEGA_EMBED")):
+        version, sha = pinned[pkg].split()
+        assert f"{var}={version}\n" in script
+        build = (STATIC / f"{pkg}.min.js").read_bytes()
+        assert hashlib.sha256(build).hexdigest() == sha, pkg
+        assert f'"{version}"'.encode() in build and b"sourceMappingURL" not in build
+        assert (
+            b"Redistribution and use in source and binary forms" in (STATIC / f"{pkg}.LICENSE").read_bytes()
+        )
+    exported = re.search(r"window\.sdpCharts = \{(.*?)\}", CHART_JS.read_text(), re.S).group(1)
+    names = set(re.findall(r"(\w+): \w+", exported))
+    assert {
+        "success",
+        "heatmap",
+        "histogram",
+        "skills",
+        "matrix",
+        "curves",
+        "growth",
+        "membership",
+        "loss",
+    } == names
 
 
 def test_data_endpoints_are_in_openapi(client: TestClient) -> None:

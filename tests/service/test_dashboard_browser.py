@@ -1,7 +1,9 @@
 """The dashboard in a real browser: headless Debian chromium driven by selenium through Debian's
 chromedriver, against the app served by uvicorn on 127.0.0.1 with a real registry (SQLite, and
-PostgreSQL when it is reachable) holding a base and a continual stage and an evaluation with a
-routing trace.
+PostgreSQL when it is reachable) holding a base and a continual stage with their success curves and
+an evaluation with a routing trace. The charts are Vega-Lite, drawn by the vendored vega-embed from
+the JSON views: the test reads the marks Vega drew (named layers of service/static/charts.js) and
+the tooltips it shows.
 
 Screenshots of every view go to $SDP_SCREENSHOT_DIR (default: the test's tmp dir).
 """
@@ -19,6 +21,7 @@ from pathlib import Path
 import pytest
 import uvicorn
 
+from service.api.dashboard import STATIC
 from service.app import create_app
 from service.registry import Registry
 from service.settings import Settings
@@ -113,7 +116,8 @@ def shots(tmp_path: Path, db_url: str) -> Path:
 
 
 def console_errors(driver) -> list[dict]:  # noqa: ANN001
-    return [e for e in driver.get_log("browser") if e["level"] in ("SEVERE", "ERROR")]
+    """Errors and warnings on the console (Vega logs a spec's problems as warnings)."""
+    return [e for e in driver.get_log("browser") if e["level"] in ("SEVERE", "ERROR", "WARNING")]
 
 
 def wait(driver, condition, timeout: float = 10.0, what: str = "condition"):  # noqa: ANN001, ANN201
@@ -146,51 +150,99 @@ def screenshot_views(driver, out: Path, prefix: str = "dashboard") -> None:  # n
     driver.set_window_size(1400, 1000)
 
 
+CHARTS = {  # chart containers per view once vega-embed drew them, and their named marks
+    "tasks": ["success"],
+    "usage": ["heatmap", "histogram", "histogram"],
+    "skills": ["skills"],
+    "continual": ["matrix", "curves"],
+    "pool": ["growth", "membership"],
+    "jobs": ["loss"],
+}
+
+
+def marks(driver, chart: str, name: str) -> int:  # noqa: ANN001
+    """Items of the Vega mark `name` (a named layer of charts.js) drawn in the chart(s) `chart`."""
+    return count(
+        driver,
+        f'[data-chart="{chart}"] svg g.{name}_marks > path, [data-chart="{chart}"] svg g.{name}_marks > text',
+    )
+
+
+def hover(driver, css: str, index: int = 0) -> str:  # noqa: ANN001
+    """Moves the pointer onto the index-th element matching css; returns the text of vega-embed's
+    tooltip once it shows."""
+    from selenium.webdriver.common.action_chains import ActionChains
+
+    ActionChains(driver).move_to_element(driver.find_elements("css selector", css)[index]).perform()
+    return str(
+        wait(
+            driver,
+            lambda d: d.execute_script(
+                "var t = document.getElementById('vg-tooltip-element');"
+                "return t && t.classList.contains('visible') && t.textContent"
+            ),
+            what=f"the tooltip of {css}",
+        )
+    )
+
+
 def test_dashboard_in_a_browser(
     registry: Registry, stage_outputs: dict[str, StageBuilt], served: Served, browser, shots: Path
 ) -> None:
     lib: Library = build_library(registry, stage_outputs)
     d = browser
     d.get(served.url + "/dashboard")
-    wait(d, lambda d: count(d, "section.view") == len(VIEWS), what="the six views")
+    n_charts = sum(len(c) for c in CHARTS.values())
+    wait(d, lambda d: count(d, "[data-chart][data-rendered] svg.marks") == n_charts, what="every chart drawn")
     d.execute_script("window.__sdpNoReload = true")
+    pinned = [line.split()[1] for line in (STATIC / "vendor.txt").read_text().splitlines()]
+    assert d.execute_script("return [vega.version, vegaLite.version, vegaEmbed.version]") == pinned
 
-    # every view renders, and its charts are non-empty SVG
+    # every view renders its tables and its Vega-Lite charts, drawn from its JSON
     assert count(d, ".error") == count(d, "#poll-error")  # no view failed (the hidden poll banner aside)
-    assert count(d, "#view-tasks tbody tr") == 2
-    assert count(d, "#view-tasks svg.success circle") == 2
-    heat_cells = count(d, "#view-usage svg.heatmap rect.cell")
-    assert heat_cells == 2 * 6  # tasks x experts of the layer
-    assert count(d, "#view-usage svg.heatmap rect.cell.na") == 2  # a cannot select b's experts
-    assert (
-        count(d, "#view-usage svg.histogram") == 2 and count(d, "#view-usage svg.histogram rect.bar") == 4 + 6
-    )
-    assert count(d, "#view-skills svg.skills path.series") == 6
-    assert (
-        count(d, "#view-continual svg.matrix rect.cell") == 3 and count(d, "#view-continual rect.fell") == 1
-    )
-    assert (
-        count(d, "#view-pool svg.growth rect.bar") == 3 and count(d, "#view-pool svg.membership circle") == 10
-    )
-    assert count(d, "#view-jobs .job") == 2 and count(d, "#view-jobs svg.loss path.series") == 1
+    for view, names in CHARTS.items():
+        got = d.execute_script(
+            "return Array.from(document.querySelectorAll(arguments[0])).map(e => e.dataset.chart)",
+            f"#view-{view} [data-chart]",
+        )
+        assert got == names, view
+    assert count(d, "#view-tasks tbody tr") == 2 and marks(d, "success", "success") == 2
+    assert marks(d, "heatmap", "cell") == 10 and marks(d, "heatmap", "na") == 2  # a cannot select 4, 5
+    assert marks(d, "histogram", "bars") == 4 + 6
+    assert count(d, '[data-chart="skills"] g.series_marks') == 6  # a line per candidate expert
+    assert marks(d, "matrix", "cell") == 3 and marks(d, "matrix", "fell") == 1
+    assert text(d, '[data-chart="matrix"] g.fell_marks text') == "▼15"
+    assert marks(d, "curves", "point") == 6 and marks(d, "curves", "band") == 2  # 2 stages x 3 points
+    assert marks(d, "growth", "bar") == 3 and marks(d, "membership", "dot") == 10
+    assert marks(d, "loss", "series") == 1
     assert "MuJoCo simulation became unstable" in d.find_element("css selector", "#view-jobs .job-error").text
-    for view in VIEWS:
-        n = count(d, f"#view-{view} svg rect, #view-{view} svg path, #view-{view} svg circle")
-        assert n > 0, f"view {view} has an empty chart"
 
-    # the layer selectors fetch the other layer without a reload
+    # the metrics table beside the matrix: b is the last task, so it has no NBT ("–", not 0)
+    b_row = d.find_elements("css selector", '#view-continual table.metrics tr[data-task="b"] td')
+    assert [c.text for c in b_row][2:4] == ["–", "–"]
+    assert count(d, "#view-continual table.metrics tbody tr") == 2
+
+    # tooltips: the value under the pointer
+    tip = hover(d, '[data-chart="matrix"] g.cell_marks > path', 0)  # a after stage 1
+    assert "90.0%" in tip and "evaluation" in tip
+    tip = hover(d, '[data-chart="curves"] g.point_marks > path', 2)  # a at step 12 of 12
+    assert "90.0%" in tip and "12" in tip
+    tip = hover(d, '[data-chart="heatmap"] g.na_marks > path', 0)
+    assert "cannot select" in tip
+
+    # the layer selectors fetch the other layer without a reload, and its charts are redrawn
     from selenium.webdriver.support.ui import Select
 
-    for view, css in (("usage", "svg.heatmap"), ("skills", "svg.skills"), ("pool", "svg.membership")):
+    for view, chart in (("usage", "heatmap"), ("skills", "skills"), ("pool", "membership")):
         Select(d.find_element("css selector", f'#view-{view} select[data-param="layer"]')).select_by_value(
             "1"
         )
         wait(
             d,
-            lambda d, v=view, c=css: "layer 1" in text(d, f"#view-{v} {c} > title"),
+            lambda d, c=chart: "layer 1" in text(d, f'[data-chart="{c}"][data-rendered] .role-title-text'),
             what=f"{view} at layer 1",
         )
-    assert count(d, "#view-usage svg.heatmap rect.cell") == heat_cells
+    assert marks(d, "heatmap", "cell") + marks(d, "heatmap", "na") == 2 * 6
 
     # a running job's progress bar moves without a reload (read through JS: the poller may swap
     # the card's element when it re-renders the loss curve)
@@ -236,7 +288,7 @@ def test_empty_registry_in_a_browser(served: Served, browser, shots: Path) -> No
     start = d.find_element("id", "getting-started").text
     assert "sdp demos generate --task lift --episodes 100 --out lift.hdf5" in start
     assert "sdp learn lift --dataset lift.hdf5" in start
-    assert count(d, "section.view .empty") == len(VIEWS)
+    assert count(d, "section.view .empty") == len(VIEWS) and count(d, "[data-chart]") == 0
     time.sleep(1.5)  # a poll of the jobs endpoint happens
     assert console_errors(d) == []
     d.set_window_size(1400, 1400)
