@@ -43,8 +43,15 @@ STAGE_KIND = {"auto": "base", "continual": "continual", "transfer": "transfer"}
 # Sized for under 25 minutes on a 2-core CPU. Measured: 50 demos with lift 800 / can 1500 steps gave
 # lift 80% and can 10% (10.6 min); the tables' runs (150 demos) reached lift 100% after 2000 steps
 # and can 94% after 2000. `--steps N` sets every stage; `make tables` trains longer.
-FULL = {"demos": 100, "steps": {"lift": 1000, "can": 2000, "stack": 1500}, "episodes": 20, "max_steps": None}
-QUICK = {"demos": 6, "steps": 20, "episodes": 2, "max_steps": 40}
+# Every stage records its success curve at 3 points (step 0, half-way, the end; `curve_episodes` each).
+FULL = {
+    "demos": 100,
+    "steps": {"lift": 1000, "can": 2000, "stack": 1500},
+    "episodes": 20,
+    "max_steps": None,
+    "curve_episodes": 10,
+}
+QUICK = {"demos": 6, "steps": 20, "episodes": 2, "max_steps": 40, "curve_episodes": 1}
 QUICK_ENV = {
     "SDP_MODEL_CONFIG": json.dumps(
         {"n_layer": 2, "n_emb": 64, "n_head": 4, "expert_hidden": 64, "n_experts": 4, "n_new_experts": 2}
@@ -204,14 +211,24 @@ def make_demos(data_dir: Path, task: str, episodes: int) -> Path:
     return path
 
 
-def learn(client: Client, state: State, task: str, mode: str, dataset: Path, steps: int | None) -> None:
+def learn(
+    client: Client, state: State, task: str, mode: str, dataset: Path, steps: int, cfg: dict[str, Any]
+) -> None:
     st = state.stage(task)
     if st.get("version") is not None:
         console.print(f"{task}: already learned (version {st['version']}), skipping")
         return
     console.rule(f"[bold]{task}: {STAGE_KIND[mode]} stage")
     if st.get("job") is None:
-        job = client.learn(task, dataset, mode=mode, steps=steps)
+        job = client.learn(
+            task,
+            dataset,
+            mode=mode,
+            steps=steps,
+            eval_every=max(1, steps // 2),
+            eval_episodes=cfg["curve_episodes"],
+            eval_max_steps=cfg["max_steps"],
+        )
         st["job"] = job["job_id"]
         state.save()
         console.print(f"queued job {job['job_id']} ({job.get('params', {}).get('mode', mode)})")
@@ -223,6 +240,10 @@ def learn(client: Client, state: State, task: str, mode: str, dataset: Path, ste
     result = final["result"]
     st.update(version=result["version"], stage=result["stage"], params=result.get("params"))
     state.save()
+    curve = result.get("curve") or []
+    if curve:
+        pts = ", ".join(f"step {p['step']}: {100 * p['success_rate']:.0f}%" for p in curve)
+        console.print(f"{task} success while it trained ({curve[0]['episodes']} episodes a point): {pts}")
     check = result.get("golden_check") or {}
     old = [f"{t['task']} v{t['version']}" for t in check.get("tasks", []) if not t.get("new")]
     if old:
@@ -271,6 +292,7 @@ def report(client: Client, state: State, url: str, data_dir: Path) -> None:
         ]
         matrix.add_row(f"{i + 1}. {task} ({STAGE_KIND[mode]})", *cells, *[""] * (len(tasks) - i - 1))
     console.print(matrix)
+    metrics_table(client.continual())
     params = Table(title="Parameters per task (active: used per token, trainable: trained by its stage)")
     for col in ("task", "stage", "version", "total", "active", "trainable"):
         params.add_column(col, justify="left" if col in ("task", "stage") else "right")
@@ -285,6 +307,27 @@ def report(client: Client, state: State, url: str, data_dir: Path) -> None:
     console.print(f"\ndashboard: [bold]{url}/dashboard[/bold]   API docs: {url}/docs")
     console.print(f"the server keeps running (pid file {data_dir / 'serve.pid'}); stop it with:")
     console.print(f"    python scripts/demo.py --stop --data-dir {data_dir}", markup=False)
+
+
+def metrics_table(view: dict[str, Any]) -> None:
+    """LIBERO's metrics under the matrix, as GET /continual computes them (docs/continual_metrics.md)."""
+    from rich.table import Table
+
+    def pct(x: float | None) -> str:
+        return "-" if x is None else f"{100 * x:.0f}%"
+
+    m = view.get("metrics") or {"tasks": [], "means": {}}
+    t = Table(
+        title="Continual-learning metrics (LIBERO): FWT forward transfer, NBT forgetting (against the "
+        "registered version; LIBERO's against the curve's best), AUC"
+    )
+    for col in ("task", "FWT", "NBT", "NBT (LIBERO)", "AUC"):
+        t.add_column(col, justify="left" if col == "task" else "right")
+    for r in m["tasks"]:
+        t.add_row(r["task"], pct(r["fwt"]), pct(r["nbt"]), pct(r["nbt_libero"]), pct(r["auc"]))
+    means = m.get("means") or {}
+    t.add_row("mean", *(pct(means.get(k)) for k in ("fwt", "nbt", "nbt_libero", "auc")), style="bold")
+    console.print(t)
 
 
 def main() -> int:
@@ -304,7 +347,7 @@ def main() -> int:
         with Client(url) as client:
             for i, (task, mode) in enumerate(STAGES):
                 steps = cfg["steps"][task] if isinstance(cfg["steps"], dict) else cfg["steps"]
-                learn(client, state, task, mode, datasets[task], steps)
+                learn(client, state, task, mode, datasets[task], steps, cfg)
                 for old, _ in STAGES[: i + 1]:
                     evaluate(client, state, task, old, cfg["episodes"], cfg["max_steps"])
             report(client, state, url, data_dir)

@@ -153,9 +153,10 @@ class Client:
         evaluate_episodes: int | None = None,
         eval_every: int | None = None,
         eval_episodes: int | None = None,
+        eval_max_steps: int | None = None,
     ) -> dict[str, Any]:
         """Queue a learning stage for `task`. `eval_every` (steps) records the stage's success curve,
-        `eval_episodes` per point. `dataset` is a local HDF5 path (uploaded first) or the
+        `eval_episodes` per point, each capped at `eval_max_steps` env steps. `dataset` is a local HDF5 path (uploaded first) or the
         id of an uploaded dataset. `mode`: auto (base on an empty registry, else continual),
         continual, or transfer (router only). Returns {"job_id", "status", ...}; with a local file
         the upload's answer is under "dataset"."""
@@ -174,7 +175,7 @@ class Client:
             "evaluate_episodes": evaluate_episodes,
         }
         if eval_every is not None:  # only sent when asked for, so older servers keep working
-            body.update(eval_every=eval_every, eval_episodes=eval_episodes)
+            body.update(eval_every=eval_every, eval_episodes=eval_episodes, eval_max_steps=eval_max_steps)
         job = self._json("POST", f"/tasks/{_seg(task)}/learn", json=body)
         if upload is not None:
             job.setdefault("dataset", upload)
@@ -254,6 +255,11 @@ class Client:
     def task(self, name: str) -> dict[str, Any]:
         """GET /tasks/{name}: obs keys, To/Ta, versions, parameter counts, evaluations."""
         return self._json("GET", f"/tasks/{_seg(name)}")
+
+    def continual(self) -> dict[str, Any]:
+        """GET /continual: the continual matrix, each stage's success curve, and LIBERO's FWT, NBT
+        and AUC per task and as means (null where unmeasured)."""
+        return self._json("GET", "/continual")
 
     def set_alias(self, task: str, version: int, pin: bool = False) -> dict[str, Any]:
         """Point the task at one of its versions (a rollback). With `pin`, new versions that register
