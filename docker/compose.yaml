@@ -27,6 +27,9 @@ x-sdp-env: &sdp-env
   SDP_DATABASE_URL: postgresql://sdp:${SDP_POSTGRES_PASSWORD:?set SDP_POSTGRES_PASSWORD (see docker/.env.example)}@postgres:5432/sdp
   SDP_BROKER_URL: redis://:${SDP_REDIS_PASSWORD:?set SDP_REDIS_PASSWORD (see docker/.env.example)}@redis:6379/0
   SDP_DATA_DIR: /data
+  # datasets go to this content-addressed blob store, which the API writes and every worker reads:
+  # one named volume on one host; on several hosts, an NFS (or other shared) volume at the same path
+  SDP_BLOB_DIR: /blobs
 
 services:
   postgres:
@@ -86,6 +89,7 @@ services:
       - "8000:8000"
     volumes:
       - api-data:/data
+      - blobs:/blobs
     depends_on:
       migrate:
         condition: service_completed_successfully
@@ -111,6 +115,8 @@ services:
     environment:
       <<: *sdp-env
       SDP_EVAL_WORKERS: "2"
+    volumes:
+      - blobs:/blobs
     deploy:
       replicas: 2
     depends_on:
@@ -139,3 +145,4 @@ volumes:
   pg-data:
   redis-data:
   api-data:
+  blobs:

@@ -19,6 +19,7 @@ from fastapi import FastAPI
 import sdp
 from service import openapi
 from service.api import continual, datasets, experts, health, jobs, policy, tasks
+from service.blobstore import BlobStore
 from service.db import make_engine, make_session_factory, read_session
 from service.errors import install_error_handlers
 from service.limits import ActBodyLimit
@@ -55,7 +56,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         settings.ensure_dirs()
         torch.set_num_threads(settings.torch_threads)
         engine = make_engine(settings.db_url)
-        registry = Registry(make_session_factory(engine))
+        registry = Registry(make_session_factory(engine), BlobStore(settings.blob_root))
         app.state.registry = registry
         app.state.server = PolicyServer(registry, settings, app.state.metrics)
         app.state.queue = JobQueue(settings)

@@ -84,7 +84,9 @@ class Task(Base):
 
 
 class Dataset(Base):
-    """An uploaded robomimic HDF5 file, stored whole so that workers on other machines can read it."""
+    """An uploaded robomimic HDF5 file: its metadata and sha256. The file itself is in the blob store
+    (`stored_in` "store", service/blobstore.py), or, for rows from before the store and registries
+    without one, in `data` (`stored_in` "database")."""
 
     __tablename__ = "datasets"
     sha256: Mapped[str] = mapped_column(SHA, primary_key=True)
@@ -95,7 +97,8 @@ class Dataset(Base):
     obs_dims: Mapped[dict[str, Any]] = mapped_column(JSON)
     action_dim: Mapped[int] = mapped_column(Integer)
     env_args: Mapped[dict[str, Any]] = mapped_column(JSON)
-    data: Mapped[bytes] = mapped_column(LargeBinary, deferred=True)
+    data: Mapped[bytes | None] = mapped_column(LargeBinary, deferred=True)
+    stored_in: Mapped[str] = mapped_column(String(16), default="database", server_default="database")
     created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
 
 

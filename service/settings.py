@@ -11,6 +11,10 @@
 |                          |                                            | experts, dashboard) need a token too        |
 | SDP_MAX_ACT_BODY_KB      | 8192                                       | largest /act request body (413 above)       |
 | SDP_MAX_UPLOAD_MB        | 1024                                       | largest dataset upload (413 above)          |
+| SDP_BLOB_DIR             | <data dir>/blobs                           | content-addressed blob store (datasets); in |
+|                          |                                            | distributed mode a shared volume, mounted   |
+|                          |                                            | at this path on the API and every worker    |
+| SDP_VALIDATE_MEMORY_MB   | 4 x SDP_MAX_UPLOAD_MB + 1024               | memory limit of the upload validator child  |
 | SDP_POLICY_CACHE_SIZE    | 16                                         | assembled policies kept (LRU)               |
 | SDP_BATCH_MAX_SIZE       | 32                                         | most /act requests run as one batch         |
 | SDP_BATCH_MAX_WAIT_MS    | 0                                          | extra wait to fill a batch (0: continuous)  |
@@ -61,6 +65,17 @@ class Settings(BaseSettings):
         default=8192, gt=0, description="Largest /policy/{task}/act request body, in KiB (413 above)."
     )
     max_upload_mb: float = Field(default=1024, gt=0, description="Largest accepted dataset upload, in MiB.")
+    blob_dir: Path | None = Field(
+        default=None,
+        description="Content-addressed blob store for datasets; default <data dir>/blobs. In distributed "
+        "mode, a shared volume mounted at the same path on the API and every worker.",
+    )
+    validate_memory_mb: float | None = Field(
+        default=None,
+        gt=0,
+        description="Address-space limit of the child process that validates an upload; default "
+        "4 x SDP_MAX_UPLOAD_MB + 1024 (what the reader may decode, plus the interpreter).",
+    )
     policy_cache_size: int = Field(default=16, ge=1, description="Assembled policies kept in memory (LRU).")
     batch_max_size: int = Field(default=32, ge=1, description="Most /act requests computed as one batch.")
     batch_max_wait_ms: float = Field(
@@ -114,6 +129,17 @@ class Settings(BaseSettings):
         An HDF5 file can declare far more than it stores (unwritten chunks, compression), so every
         array is sized against this before it is read (sdp.data.hdf5_guard.Budget)."""
         return self.max_upload_bytes * READ_PER_UPLOAD_BYTE
+
+    @property
+    def blob_root(self) -> Path:
+        """The blob store's directory (SDP_BLOB_DIR, else <data dir>/blobs)."""
+        return self.blob_dir if self.blob_dir is not None else self.data_dir / "blobs"
+
+    @property
+    def validate_memory_bytes(self) -> int:
+        if self.validate_memory_mb is not None:
+            return int(self.validate_memory_mb * 2**20)
+        return self.max_read_bytes + 1024 * 2**20
 
     def ensure_dirs(self) -> None:
         self.data_dir.mkdir(parents=True, exist_ok=True)

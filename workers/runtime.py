@@ -179,6 +179,7 @@ def library_key(lib: LibraryState) -> tuple:
 def make_registry(settings: Settings) -> Registry:
     """A registry with its own engine. PostgreSQL connections time out instead of hanging when the
     server cannot be reached, and TCP keepalives notice a dead peer during a long job."""
+    from service.blobstore import BlobStore
     from service.db import is_sqlite, make_engine, make_session_factory
 
     url = settings.db_url
@@ -191,7 +192,7 @@ def make_registry(settings: Settings) -> Registry:
             "keepalives_interval": 10,
             "keepalives_count": 3,
         }
-    return Registry(make_session_factory(make_engine(url, **kwargs)))
+    return Registry(make_session_factory(make_engine(url, **kwargs)), BlobStore(settings.blob_root))
 
 
 _RUNTIME: Runtime | None = None

@@ -1,11 +1,15 @@
-"""POST /datasets: upload a robomimic HDF5 file. The body is streamed to a temp file in the data dir
-(never held in memory whole) and refused with 413 as soon as it passes SDP_MAX_UPLOAD_MB."""
+"""POST /datasets: upload a robomimic HDF5 file. The body is streamed to a temp file in the blob
+store's own directory and hashed as it streams (never held in memory whole), refused with 413 as
+soon as it passes SDP_MAX_UPLOAD_MB, validated in a child process under a memory limit
+(SDP_VALIDATE_MEMORY_MB), then renamed into the content-addressed store (service/blobstore.py)."""
 
 from __future__ import annotations
 
 import contextlib
 import os
 import tempfile
+from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -15,6 +19,7 @@ from python_multipart.multipart import MultipartParseError, MultipartParser, par
 from starlette.concurrency import run_in_threadpool
 
 from service.api import AUTH, responses
+from service.blobstore import HashingWriter
 from service.deps import Authorized, ReadAuthorized, RegistryDep, SettingsDep
 from service.errors import ApiError
 from service.registry import DatasetInfo
@@ -117,8 +122,16 @@ def _too_large(limit: int) -> ApiError:
     return ApiError(413, f"the upload exceeds the limit of {limit / 2**20:g} MiB (SDP_MAX_UPLOAD_MB)", "file")
 
 
-async def receive_file(request: Request, limit: int, tmp_dir: Path) -> tuple[Path, str | None]:
-    """Stream the multipart field `file` into a temp file; (path, client file name)."""
+@dataclass(frozen=True)
+class Received:
+    path: Path  # the temp file
+    filename: str | None  # the client's file name
+    sha256: str  # of the file's bytes, computed as they streamed in
+    size: int
+
+
+async def receive_file(request: Request, limit: int, tmp_dir: Path) -> Received:
+    """Stream the multipart field `file` into a temp file in `tmp_dir`, hashing it on the way."""
     mime, opts = parse_options_header(request.headers.get("content-type", ""))
     boundary = opts.get(b"boundary")
     if mime != b"multipart/form-data" or not boundary:
@@ -132,7 +145,8 @@ async def receive_file(request: Request, limit: int, tmp_dir: Path) -> tuple[Pat
     fd, name = tempfile.mkstemp(prefix="upload-", suffix=".hdf5", dir=tmp_dir)
     path = Path(name)
     try:
-        with os.fdopen(fd, "wb") as out:
+        with os.fdopen(fd, "wb") as raw:
+            out = HashingWriter(raw)
             part = _FilePart(out, limit)
             parser = MultipartParser(boundary, part.callbacks())  # type: ignore[arg-type]
             received = 0
@@ -154,7 +168,7 @@ async def receive_file(request: Request, limit: int, tmp_dir: Path) -> tuple[Pat
     if not part.found:
         path.unlink(missing_ok=True)
         raise ApiError(422, "the multipart body has no field 'file' (the robomimic HDF5 file)", "file")
-    return path, part.filename
+    return Received(path, part.filename, out.hexdigest(), out.size)
 
 
 @router.post(
@@ -172,12 +186,23 @@ async def upload_dataset(request: Request, registry: RegistryDep, settings: Sett
     (only bytes inside the upload are read), non-numeric arrays, non-integer or negative counts, and
     arrays that declare more than SDP_MAX_UPLOAD_MB x 4 in all (checked before reading them)."""
     limit = settings.max_upload_bytes
-    path, filename = await receive_file(request, limit, settings.data_dir / "uploads")
+    tmp_dir = registry.store.tmp_dir if registry.store is not None else settings.data_dir / "uploads"
+    got = await receive_file(request, limit, tmp_dir)
     try:
-        info = await run_in_threadpool(registry.add_dataset_file, path, filename, settings.max_read_bytes)
+        info = await run_in_threadpool(
+            partial(
+                registry.add_dataset_file,
+                got.path,
+                got.filename,
+                settings.max_read_bytes,
+                sha256=got.sha256,
+                move=True,
+                memory_bytes=settings.validate_memory_bytes,
+            )
+        )
     finally:
         with contextlib.suppress(OSError):
-            path.unlink()
+            got.path.unlink()
     return dataset_out(info)
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from contextlib import AbstractContextManager
 from typing import TypeVar
@@ -11,6 +12,7 @@ from sqlalchemy.exc import IntegrityError as DBIntegrityError
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
+from service.blobstore import BlobStore
 from service.db import make_engine, make_session_factory, read_session, write_session
 
 T = TypeVar("T")
@@ -19,18 +21,22 @@ T = TypeVar("T")
 class RegistryBase:
     """Holds the session factory. Every public method runs in its own transaction."""
 
-    def __init__(self, session_factory: sessionmaker[Session]):
+    def __init__(self, session_factory: sessionmaker[Session], store: BlobStore | None = None):
+        """`store`: where datasets go (service/blobstore.py). Without one, new datasets are kept in
+        the database, as before the store existed (fine for small files only)."""
         self.session_factory = session_factory
+        self.store = store
 
     @classmethod
-    def from_url(cls, url: str):  # noqa: ANN206 - returns the subclass
-        return cls(make_session_factory(make_engine(url)))
+    def from_url(cls, url: str, blob_dir: str | os.PathLike[str] | None = None):  # noqa: ANN206 - the subclass
+        return cls(make_session_factory(make_engine(url)), BlobStore(blob_dir) if blob_dir else None)
 
     @classmethod
     def from_settings(cls, settings=None):  # noqa: ANN001, ANN206
         from service.settings import get_settings
 
-        return cls.from_url((settings or get_settings()).db_url)
+        settings = settings or get_settings()
+        return cls.from_url(settings.db_url, settings.blob_root)
 
     @property
     def engine(self) -> Engine:
