@@ -34,6 +34,7 @@ STATIC_FILES = {
     "dashboard.css": "text/css",
     "dashboard.js": JS,
     "charts.js": JS,  # the Vega-Lite spec of each chart
+    "charts_library.js": JS,
     "vega.min.js": JS,  # vendored, versions in service/static/vendor.txt
     "vega-lite.min.js": JS,
     "vega-embed.min.js": JS,

@@ -3,7 +3,7 @@
 Tables, notes, selectors and job cards arrive rendered; each chart is an empty container
 (`<div data-chart=NAME>`) that service/static/dashboard.js fills: it fetches the view's JSON
 (`GET /dashboard/api/{view}`, the same model this fragment was built from) and draws the chart with
-Vega-Lite from the spec in service/static/charts.js. The script also swaps fragments
+Vega-Lite from the spec in service/static/charts*.js. The script also swaps fragments
 (`GET /dashboard/views/{view}`) when a selector changes, and polls `GET /dashboard/api/jobs` to move
 the progress bars.
 """

@@ -95,6 +95,7 @@ def build_library(registry: Registry, stages: dict[str, StageBuilt]) -> Library:
 API = ("overview", "tasks", "usage", "skills", "continual", "pool", "jobs")
 VIEWS = ("overview", "tasks", "usage", "skills", "continual", "pool", "jobs")
 CHART_JS = STATIC / "charts.js"
+CHARTS = ("success", "heatmap", "histogram", "skills", "matrix", "curves", "growth", "membership", "loss")
 
 
 def charts(html: str) -> list[str]:
@@ -271,19 +272,11 @@ def test_assets_are_served_and_vendored_at_the_pinned_versions(client: TestClien
         assert (
             b"Redistribution and use in source and binary forms" in (STATIC / f"{pkg}.LICENSE").read_bytes()
         )
-    exported = re.search(r"window\.sdpCharts = \{(.*?)\}", CHART_JS.read_text(), re.S).group(1)
-    names = set(re.findall(r"(\w+): \w+", exported))
-    assert {
-        "success",
-        "heatmap",
-        "histogram",
-        "skills",
-        "matrix",
-        "curves",
-        "growth",
-        "membership",
-        "loss",
-    } == names
+    # every chart the pages name is one that charts.js or charts_library.js defines
+    js = CHART_JS.read_text() + (STATIC / "charts_library.js").read_text()
+    exported = re.search(r"window\.sdpCharts = \{(.*?)util:", js, re.S).group(1)
+    names = set(re.findall(r"(\w+): \1\b", exported)) | set(re.findall(r"charts\.(\w+) = \1;", js))
+    assert names == set(CHARTS)
 
 
 def test_data_endpoints_are_in_openapi(client: TestClient) -> None:

@@ -2,7 +2,7 @@
 chromedriver, against the app served by uvicorn on 127.0.0.1 with a real registry (SQLite, and
 PostgreSQL when it is reachable) holding a base and a continual stage with their success curves and
 an evaluation with a routing trace. The charts are Vega-Lite, drawn by the vendored vega-embed from
-the JSON views: the test reads the marks Vega drew (named layers of service/static/charts.js) and
+the JSON views: the test reads the marks Vega drew (named layers of service/static/charts*.js) and
 the tooltips it shows.
 
 Screenshots of every view go to $SDP_SCREENSHOT_DIR (default: the test's tmp dir).
@@ -161,7 +161,7 @@ CHARTS = {  # chart containers per view once vega-embed drew them, and their nam
 
 
 def marks(driver, chart: str, name: str) -> int:  # noqa: ANN001
-    """Items of the Vega mark `name` (a named layer of charts.js) drawn in the chart(s) `chart`."""
+    """Items of the Vega mark `name` (a named layer of charts*.js) drawn in the chart(s) `chart`."""
     return count(
         driver,
         f'[data-chart="{chart}"] svg g.{name}_marks > path, [data-chart="{chart}"] svg g.{name}_marks > text',
@@ -229,6 +229,8 @@ def test_dashboard_in_a_browser(
     assert "90.0%" in tip and "12" in tip
     tip = hover(d, '[data-chart="heatmap"] g.na_marks > path', 0)
     assert "cannot select" in tip
+    tip = hover(d, '[data-chart="loss"] g.hover_marks > path', 5)  # the last of 6 reported points
+    assert "50" in tip and f"{1.2 / (1 + 50 / 8):.4g}" in tip
 
     # the layer selectors fetch the other layer without a reload, and its charts are redrawn
     from selenium.webdriver.support.ui import Select
