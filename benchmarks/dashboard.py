@@ -1,13 +1,17 @@
 """Latency of the dashboard's endpoints on a registry of 8 tasks with 64 experts per MoE layer.
 
-    .venv/bin/python benchmarks/dashboard.py [--calls 50] [--layers 4] [--database-url URL]
+    .venv/bin/python benchmarks/dashboard.py [--calls 50] [--layers 4] [--database-url URL] [--browser 10]
 
 The registry is real but untrained: a base stage (task t0, 8 experts per layer) and 7 continual
 stages (8 new experts each), registered through Registry.register_stage with their golden checks;
 3 evaluations per task (the last with a routing trace of 50 policy calls from TaskPolicy.trace);
 24 finished learn jobs with full 5000-point loss histories, 2 running and 2 failed. Each endpoint is
 called through the app (FastAPI TestClient, so routing, validation and JSON encoding count), after
-3 warm-up calls. Prints a Markdown table and writes benchmarks/results/dashboard.json.
+3 warm-up calls. With `--browser N`, the page is also loaded N times (after one warm-up load) in
+headless chromium (Debian's chromium and chromedriver, as the browser test) from the app under
+uvicorn: the time from navigation start until vega-embed has drawn every chart (the charts are drawn
+in the browser from the JSON views). Prints a Markdown table and writes
+benchmarks/results/dashboard.json.
 """
 
 from __future__ import annotations
@@ -16,9 +20,12 @@ import argparse
 import json
 import os
 import platform
+import shutil
+import socket
 import statistics
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -26,6 +33,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+import uvicorn  # noqa: E402
+from fastapi import FastAPI  # noqa: E402
 from fastapi.testclient import TestClient  # noqa: E402
 from sqlalchemy import update  # noqa: E402
 
@@ -137,12 +146,75 @@ def measure(client: TestClient, path: str, calls: int) -> dict:
     }
 
 
+# resolves with performance.now() (ms since navigation start) once every chart container holds a drawing
+ALL_DRAWN = """
+var done = arguments[arguments.length - 1];
+(function check() {
+  var all = document.querySelectorAll('[data-chart]').length;
+  var drawn = document.querySelectorAll('[data-chart][data-rendered] svg').length;
+  if (all > 0 && drawn === all) done([performance.now(), all]); else requestAnimationFrame(check);
+})();
+"""
+
+
+def measure_browser(app: FastAPI, loads: int) -> dict:
+    """Page load to every chart drawn, in headless chromium, from the app under uvicorn."""
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    chromium, driver_bin = shutil.which("chromium"), shutil.which("chromedriver")
+    if not (chromium and driver_bin):
+        raise SystemExit("--browser needs Debian's chromium and chromedriver (`make system-deps`)")
+    sock = socket.socket()
+    sock.bind(("127.0.0.1", 0))
+    server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="on"))
+    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
+    thread.start()
+    while not server.started:
+        time.sleep(0.05)
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = chromium
+    for flag in (
+        "--headless=new",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-dev-shm-usage",
+        "--window-size=1400,1000",
+    ):
+        opts.add_argument(flag)
+    d = webdriver.Chrome(service=Service(driver_bin), options=opts)
+    d.set_script_timeout(60)
+    url = f"http://127.0.0.1:{sock.getsockname()[1]}/dashboard"
+    times, charts = [], 0
+    try:
+        for i in range(loads + 1):
+            d.get(url)
+            ms, charts = d.execute_async_script(ALL_DRAWN)
+            if i:  # the first load warms the caches
+                times.append(float(ms))
+    finally:
+        d.quit()
+        server.should_exit = True
+        thread.join(10)
+        sock.close()
+    times.sort()
+    return {
+        "endpoint": f"browser: /dashboard to {charts} charts drawn",
+        "calls": loads,
+        "median_ms": statistics.median(times),
+        "p95_ms": times[min(int(0.95 * loads), loads - 1)],
+        "max_ms": times[-1],
+        "bytes": 0,
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--calls", type=int, default=50)
     ap.add_argument("--layers", type=int, default=4)
     ap.add_argument("--database-url", default=None, help="an empty, migrated database (default: temp SQLite)")
     ap.add_argument("--out", type=Path, default=OUT)
+    ap.add_argument("--browser", type=int, default=0, help="also time N page loads in headless chromium")
     args = ap.parse_args()
     torch.set_num_threads(1)
 
@@ -157,12 +229,16 @@ def main() -> None:
     reg.dispose()
 
     rows = []
-    with TestClient(create_app(Settings(data_dir=Path(tmp.name) / "data", database_url=url))) as client:
+    settings = Settings(data_dir=Path(tmp.name) / "data", database_url=url)
+    with TestClient(create_app(settings)) as client:
         experts = client.get("/dashboard/api/overview").json()["experts_per_layer"]
         assert experts == [64] * args.layers, experts
         for path in endpoints(args.layers, trace_eval):
             rows.append(measure(client, path, args.calls))
             print(f"{path}: {rows[-1]['median_ms']:.1f} ms", file=sys.stderr)
+    if args.browser:
+        rows.append(measure_browser(create_app(settings), args.browser))
+        print(f"{rows[-1]['endpoint']}: {rows[-1]['median_ms']:.1f} ms", file=sys.stderr)
 
     print(
         f"\n{N_TASKS} tasks, {experts[0]} experts per layer, {args.layers} layers; {args.calls} calls each\n"
@@ -170,9 +246,9 @@ def main() -> None:
     print("| endpoint | median (ms) | p95 (ms) | max (ms) | response (kB) |")
     print("|---|---|---|---|---|")
     for r in rows:
+        size = f"{r['bytes'] / 1024:.1f}" if r["bytes"] else "–"
         print(
-            f"| `{r['endpoint']}` | {r['median_ms']:.1f} | {r['p95_ms']:.1f} | {r['max_ms']:.1f} "
-            f"| {r['bytes'] / 1024:.1f} |"
+            f"| `{r['endpoint']}` | {r['median_ms']:.1f} | {r['p95_ms']:.1f} | {r['max_ms']:.1f} | {size} |"
         )
     api = [r for r in rows if "/api/" in r["endpoint"]]
     print(f"\nslowest data endpoint p95: {max(r['p95_ms'] for r in api):.1f} ms (goal < 100 ms)")
@@ -187,6 +263,7 @@ def main() -> None:
         "layers": args.layers,
         "trace_calls": TRACE_CALLS,
         "calls": args.calls,
+        "browser_loads": args.browser,
         "build_s": build_s,
     }
     args.out.write_text(json.dumps({"meta": meta, "results": rows}, indent=2) + "\n")

@@ -1,4 +1,4 @@
-// sdp-service dashboard: draws each view's charts (Vega-Lite through vega-embed, specs in charts.js)
+// sdp-service dashboard: draws each view's charts (Vega-Lite through vega-embed, specs in charts*.js)
 // from the view's JSON (`GET /dashboard/api/{view}`), swaps server-rendered fragments (tables, notes,
 // chart containers) when a selector changes, and polls the jobs endpoint every second to move progress
 // bars without a reload.
@@ -59,6 +59,20 @@
     sec.querySelectorAll("[data-chart]").forEach(function (el) { if (el.vegaResult) el.vegaResult.finalize(); });
   }
 
+  function embed(el, data) {
+    // one chart: its spec from charts*.js, drawn by vega-embed; a failure stays in its container
+    return Promise.resolve()
+      .then(function () {
+        var spec = window.sdpCharts[el.dataset.chart](data, el.dataset);
+        if (!spec) { el.textContent = ""; return null; }
+        return vegaEmbed(el, spec, EMBED).then(function (result) {
+          el.vegaResult = result;
+          el.dataset.rendered = "true";
+        });
+      })
+      .catch(function (e) { showError(el, "Could not draw the " + el.dataset.chart + " chart: " + e.message); });
+  }
+
   function draw(view, gen) {
     // the view's charts, from its JSON (one request for all of them)
     var sec = section(view);
@@ -67,20 +81,12 @@
     var q = params(view);
     return fetchChecked("/dashboard/api/" + view + (q ? "?" + q : ""), title(sec) + " charts", true)
       .then(function (data) {
-        if (generation[view] !== gen) return;
-        return Promise.all(Array.prototype.map.call(els, function (el) {
-          var spec = window.sdpCharts[el.dataset.chart](data, el.dataset);
-          if (!spec) { el.textContent = ""; return null; }
-          return vegaEmbed(el, spec, EMBED).then(function (result) {
-            el.vegaResult = result;
-            el.dataset.rendered = "true";
-          });
-        }));
+        if (generation[view] !== gen) return null;
+        return Promise.all(Array.prototype.map.call(els, function (el) { return embed(el, data); }));
       })
       .catch(function (e) {
-        els.forEach(function (el) { showError(el, message(e, title(sec) + " charts")); });
-      })
-      .finally(function () { if (generation[view] === gen) sec.dataset.drawnAt = String(Date.now()); });
+        if (generation[view] === gen) els.forEach(function (el) { showError(el, message(e, title(sec) + " charts")); });
+      });
   }
 
   function load(view) {
