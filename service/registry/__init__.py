@@ -20,10 +20,13 @@ Jobs
     set_broker_task_id(job_id, broker_task_id)
 
 Datasets
-    add_dataset(data: bytes, filename=None) -> DatasetInfo    validated by sdp.data.robomimic
-    add_dataset_file(path, filename=None) -> DatasetInfo
-    get_dataset(sha) -> DatasetInfo;  dataset_bytes(sha) -> bytes
-    dataset_demos(sha, obs_keys=None, action_dim=None) -> sdp.data.types.DemoSet
+    add_dataset(data: bytes, filename=None) -> DatasetInfo    validated by sdp.data.robomimic, in a
+                                                       child process (sdp.data.validate)
+    add_dataset_file(path, filename=None, max_read_bytes=None, *, sha256=None, move=False,
+                     memory_bytes=None) -> DatasetInfo    the file goes to the blob store
+                                                       (`Registry(session_factory, BlobStore(dir))`)
+    get_dataset(sha) -> DatasetInfo;  dataset_bytes(sha) -> bytes;  dataset_path(sha) -> Path
+    dataset_demos(sha, obs_keys=None, action_dim=None) -> sdp.data.types.DemoSet   sha256 checked
 
 Stages (what a learn worker calls, in this order)
     allocate_expert_ids(job_id, n) -> list[int]        atomic, monotonic, idempotent per job
