@@ -76,6 +76,13 @@ def parse() -> argparse.Namespace:
     ap.add_argument("--eval-workers", type=int, default=2, help="processes per in-library evaluation")
     ap.add_argument("--max-steps", type=int, default=None, help="episode step cap (default: each task's own)")
     ap.add_argument(
+        "--curve-points",
+        type=int,
+        default=4,
+        help="Table A: evaluate each stage's task this many times while it trains, plus step 0 (for FWT and AUC)",
+    )
+    ap.add_argument("--curve-episodes", type=int, default=10, help="episodes per point of those curves")
+    ap.add_argument(
         "--render",
         action="store_true",
         help="only rewrite docs/results.md and the JSON from the recorded state (give the run's other options too)",
@@ -99,6 +106,7 @@ class Harness:
         if a.quick:
             a.demos, a.episodes, a.steps, a.eval_workers = 4, 5, 20, 1
             a.max_steps = a.max_steps or 40
+            a.curve_points, a.curve_episodes = 2, 1
         # quick: a tiny model, so that the smoke test checks the path, not the learning
         self.model = QUICK_MODEL if a.quick else {}
         self.svc_env = {"SDP_MODEL_CONFIG": json.dumps(self.model), "SDP_EVAL_WORKERS": str(a.eval_workers)}
@@ -154,6 +162,18 @@ class Harness:
             raise SystemExit("evaluation seeds overlap the demonstration seeds")
 
     # -- service lineages --------------------------------------------------------------------------
+    def curve(self, task: str) -> dict[str, Any] | None:
+        """Table A's success curve during a stage: step 0 and `--curve-points` more, on EVAL_SEED."""
+        if self.a.curve_points <= 0:
+            return None
+        every = max(1, self.steps[task] // self.a.curve_points)
+        return {
+            "every": every,
+            "episodes": self.a.curve_episodes,
+            "max_steps": self.a.max_steps,
+            "seed": EVAL_SEED,
+        }
+
     def service_chain(
         self, lineage: str, prefix: str, chain: list[tuple[str, str]], evals: str, env=None
     ) -> None:
@@ -165,7 +185,15 @@ class Harness:
                 self.state.once(
                     f"{prefix}/s{i}/train",
                     lambda task=task, data=data, mode=mode: (
-                        service_run.learn(client, task, data, mode, self.steps[task]) | {"task": task}
+                        service_run.learn(
+                            client,
+                            task,
+                            data,
+                            mode,
+                            self.steps[task],
+                            self.curve(task) if prefix == "A/sdp" else None,
+                        )
+                        | {"task": task}
                     ),
                 )
                 targets = [t for t, _ in chain[:i]] if evals == "all" else [task]
@@ -217,7 +245,9 @@ class Harness:
                 def train(task=task, folder=folder, prev=prev) -> dict[str, Any]:
                     policy = snapshot.load(prev)
                     demos = {task: read_demos(self.demos(task), obs_keys=list(DEFAULT_OBS_KEYS))}
-                    out = inlib.train_stage(policy, "fft", demos, self.steps[task])
+                    out = inlib.train_stage(
+                        policy, "fft", demos, self.steps[task], self.curve(task), self.a.eval_workers
+                    )
                     snapshot.save(policy, folder)
                     return out
 

@@ -154,9 +154,11 @@ class Client:
         eval_every: int | None = None,
         eval_episodes: int | None = None,
         eval_max_steps: int | None = None,
+        eval_seed: int = 0,
     ) -> dict[str, Any]:
         """Queue a learning stage for `task`. `eval_every` (steps) records the stage's success curve,
-        `eval_episodes` per point, each capped at `eval_max_steps` env steps. `dataset` is a local HDF5 path (uploaded first) or the
+        `eval_episodes` per point, each capped at `eval_max_steps` env steps, on
+        `eval_seed`'s episodes. `dataset` is a local HDF5 path (uploaded first) or the
         id of an uploaded dataset. `mode`: auto (base on an empty registry, else continual),
         continual, or transfer (router only). Returns {"job_id", "status", ...}; with a local file
         the upload's answer is under "dataset"."""
@@ -175,7 +177,12 @@ class Client:
             "evaluate_episodes": evaluate_episodes,
         }
         if eval_every is not None:  # only sent when asked for, so older servers keep working
-            body.update(eval_every=eval_every, eval_episodes=eval_episodes, eval_max_steps=eval_max_steps)
+            body.update(
+                eval_every=eval_every,
+                eval_episodes=eval_episodes,
+                eval_max_steps=eval_max_steps,
+                eval_seed=eval_seed,
+            )
         job = self._json("POST", f"/tasks/{_seg(task)}/learn", json=body)
         if upload is not None:
             job.setdefault("dataset", upload)

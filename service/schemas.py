@@ -152,6 +152,14 @@ class LearnRequest(Request):
         description="Step cap of each curve episode; null: the task's own (e.g. 400 for can).",
         examples=[400],
     )
+    eval_seed: int = Field(
+        default=0,
+        ge=0,
+        le=2**53 - 1,
+        description="Seed of the curve's episodes (episode i starts from episode_seed(seed, i)), the same at "
+        "every point; use the seed of your later evaluations to compare with them.",
+        examples=[0],
+    )
 
 
 class JobAccepted(BaseModel):

@@ -153,6 +153,7 @@ def learn(rt: Runtime, job: JobInfo, monitor: Monitor, send: Send) -> dict[str, 
             eval_every,
             p.get("eval_episodes"),
             cfg.steps,
+            seed=int(p.get("eval_seed") or 0),
             max_steps=p.get("eval_max_steps"),
         )
     monitor.write({"phase": "training", "step": 0, "total_steps": cfg.steps, "stage": lib.mode})

@@ -14,14 +14,49 @@ from sdp.data.types import DemoSet
 from sdp.pipeline import run_stage
 from sdp.policy import SparseDiffusionPolicy
 from sdp.sim.evaluate import evaluate
+from sdp.sim.live import evaluate_live
 
 
 def train_stage(
-    policy: SparseDiffusionPolicy, stage: str, demos: dict[str, DemoSet], steps: int
+    policy: SparseDiffusionPolicy,
+    stage: str,
+    demos: dict[str, DemoSet],
+    steps: int,
+    curve: dict[str, Any] | None = None,
+    workers: int = 1,
 ) -> dict[str, Any]:
-    res = run_stage(policy, stage, demos, TrainConfig(steps=steps))
+    """One in-library stage. With `curve` ({"every", "episodes", "max_steps", "seed"}), the (first)
+    task is evaluated at step 0, every `every` steps and at the end, as a learn job's eval_every."""
     name = next(iter(demos))
+    points: list[dict[str, Any]] = []
+
+    def hook(step: int, pol: SparseDiffusionPolicy) -> None:
+        assert curve is not None
+        if step % curve["every"] and step != steps:
+            return
+        r = evaluate_live(
+            pol,
+            name,
+            env=name,
+            episodes=curve["episodes"],
+            seed=curve["seed"],
+            workers=min(workers, curve["episodes"]),
+            max_steps=curve["max_steps"],
+        )
+        points.append(
+            {"step": step, "success_rate": r.success_rate, "episodes": r.n_episodes, "ci95": list(r.ci95)}
+        )
+
+    res = run_stage(
+        policy,
+        stage,
+        demos,
+        TrainConfig(steps=steps),
+        on_checkpoint=hook if curve else None,
+        checkpoint_every=curve["every"] if curve else 0,
+    )
     return {
+        "curve": points,
         "steps": res.train.steps,
         "train_wall_s": round(res.train.wall_s, 1),
         "samples_per_s": round(res.train.samples_per_s, 1),

@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 from benchmarks.tables.state import State
+from sdp.continual_metrics import TaskSeries, continual_metrics
 
 CHAIN = ["lift", "can", "square"]
 
@@ -36,6 +37,44 @@ def table_a(st: State) -> list[str]:
         cells.append(" / ".join(aps))
         lines.append("| " + " | ".join(cells) + " |")
     return lines
+
+
+def metrics_a(st: State) -> list[str]:
+    """LIBERO's FWT, NBT (against the registered version, and LIBERO's against the curve's best) and
+    AUC for Table A's rows, computed by the service's own code (sdp.continual_metrics) from the same
+    cells and from each stage's curve (missing where a stage recorded none)."""
+    lines = [
+        "| Method | Task | FWT | NBT | NBT (LIBERO) | AUC |",
+        "|---|---|---|---|---|---|",
+    ]
+    for row, label in (("sdp", "SDP"), ("fft", "FFT")):
+        series = []
+        for k, task in enumerate(CHAIN):
+            own = st.get(f"A/{row}/s{k + 1}/eval/{task}")
+            later = [st.get(f"A/{row}/s{i + 1}/eval/{task}") for i in range(k + 1, len(CHAIN))]
+            tr = st.get(f"A/{row}/s{k + 1}/train") or {}
+            series.append(
+                TaskSeries(
+                    task,
+                    curve=[p["success_rate"] for p in tr.get("curve") or []],
+                    own=own["success_rate"] if own else None,
+                    later=[c["success_rate"] if c else None for c in later],
+                )
+            )
+        got = continual_metrics(series)
+        for t in got.tasks:
+            lines.append(
+                f"| {label} | {t.task} | {_num(t.fwt)} | {_num(t.nbt)} | {_num(t.nbt_libero)} | {_num(t.auc)} |"
+            )
+        mm = got.means
+        lines.append(
+            f"| **{label}** | **mean** | {_num(mm['fwt'])} | {_num(mm['nbt'])} | {_num(mm['nbt_libero'])} | {_num(mm['auc'])} |"
+        )
+    return lines
+
+
+def _num(x: float | None) -> str:
+    return "—" if x is None else f"{x:.2f}"
 
 
 def table_b(st: State) -> list[str]:
@@ -150,6 +189,11 @@ def render(st: State, meta: dict[str, Any]) -> str:
         "Stages lift → can → square. After each stage, every task seen so far is evaluated.",
         "",
         *table_a(st),
+        "",
+        "Continual-learning metrics (LIBERO's definitions, docs/continual_metrics.md), from the cells above and",
+        "each stage's success curve; — where a stage recorded no curve (FWT and AUC need one):",
+        "",
+        *metrics_a(st),
         "",
         "Earlier tasks, episode by episode (the evaluation seeds are the same in every cell):",
         "",

@@ -77,8 +77,20 @@ def wait_job(client: Client, job: dict[str, Any], label: str) -> dict[str, Any]:
     return done
 
 
-def learn(client: Client, task: str, dataset: Path, mode: str, steps: int) -> dict[str, Any]:
-    job = wait_job(client, client.learn(task, dataset, mode=mode, steps=steps), f"learn {task}")
+def learn(
+    client: Client, task: str, dataset: Path, mode: str, steps: int, curve: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """A learn job, followed to its end; with `curve` ({"every", "episodes", "max_steps"}) it records
+    the stage's success curve (eval_every)."""
+    kw = {}
+    if curve:
+        kw = {
+            "eval_every": curve["every"],
+            "eval_episodes": curve["episodes"],
+            "eval_max_steps": curve["max_steps"],
+            "eval_seed": curve["seed"],
+        }
+    job = wait_job(client, client.learn(task, dataset, mode=mode, steps=steps, **kw), f"learn {task}")
     info = client.task(task)
     res = job.get("result") or {}
     return {
@@ -88,6 +100,7 @@ def learn(client: Client, task: str, dataset: Path, mode: str, steps: int) -> di
         "version": info["version"],
         "params": {t["name"]: client.task(t["name"])["params"] for t in client.tasks()},
         "train": {k: res[k] for k in ("wall_s", "samples_per_s", "final_loss", "val_loss") if k in res},
+        "curve": res.get("curve") or [],
     }
 
 

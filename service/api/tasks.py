@@ -146,6 +146,7 @@ def learn(
         "eval_every": body.eval_every,
         "eval_episodes": body.eval_episodes,
         "eval_max_steps": body.eval_max_steps,
+        "eval_seed": body.eval_seed,
     }
     return queue_job(registry, queue, "transfer" if mode == "transfer" else "learn", name, params)
 
