@@ -127,16 +127,30 @@ def _stored(v: _Version, actions: Tensor, here: dict[str, Any]) -> dict[str, Any
     }
 
 
-def check_stage(
-    s: Session, out: StageOutputs, next_versions: dict[str, int]
-) -> tuple[dict[str, Any], set[tuple[str, int]]]:
-    """(the check, the served (task, version) pairs it covered). `next_versions` is the version each
-    of the stage's tasks will get. Reads only; computes on this machine. The caller registers the
-    stage only if `check["ok"]`, and only while the same versions are served."""
+@dataclass(frozen=True)
+class Versions:
+    """What a check needs from the registry, read in one short read transaction."""
+
+    old: list[_Version]  # every served version
+    new: list[_Version]  # the stage's versions
+
+    @property
+    def served(self) -> set[tuple[str, int]]:
+        return {(v.task, v.version) for v in self.old}
+
+
+def collect(s: Session, out: StageOutputs, next_versions: dict[str, int]) -> Versions:
+    """Read what `check_stage` compares. `next_versions` is the version each of the stage's tasks
+    will get."""
+    return Versions(_old_versions(s), _new_versions(s, out, next_versions))
+
+
+def check_stage(versions: Versions, out: StageOutputs) -> dict[str, Any]:
+    """The check, computed on this machine with no database session open. The caller registers the
+    stage only if `check["ok"]`, and only while `versions.served` are still the served versions."""
     here = platform_signature()
     stage_experts = {(int(e.meta["layer"]), int(e.meta["id"])): e for e in out.experts}
-    old = _old_versions(s)
-    new = _new_versions(s, out, next_versions)
+    old, new = versions.old, versions.new
     new_names = {v.task for v in new}
 
     # after: one library per trunk, the stage's experts overlaid on the registry's
@@ -195,4 +209,4 @@ def check_stage(
         "cross_platform_max_abs_diff": max(foreign) if foreign else None,
         "tasks": sorted(checks, key=lambda c: (c["task"], c["version"])),
     }
-    return result, {(v.task, v.version) for v in old}
+    return result

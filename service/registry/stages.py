@@ -242,10 +242,11 @@ class StagesMixin(RegistryBase):
             if done is not None:
                 return done
             _validate(outputs, parent_trunk)
-            with self._read() as s:  # the check reads, then computes: no write lock is held
+            with self._read() as s:  # a short read; the check computes with no transaction open
                 versions = _next_versions(s, outputs)
-                check, served = goldens.check_stage(s, outputs, versions)
-            check = json_safe(check)
+                plan = goldens.collect(s, outputs, versions)
+            check = json_safe(goldens.check_stage(plan, outputs))
+            served = plan.served
             if not check["ok"]:
                 bad = [f"{c['task']} v{c['version']}" for c in check["tasks"] if not c["equal"]]
                 raise GoldenMismatch(
