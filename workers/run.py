@@ -74,6 +74,10 @@ def worker_env(settings: Any = None, extra: Mapping[str, str] | None = None) -> 
             env["SDP_BROKER_URL"] = settings.broker_url
         else:
             env.pop("SDP_BROKER_URL", None)
+        if settings.blob_dir is not None:  # the blob store the API writes datasets to
+            env["SDP_BLOB_DIR"] = str(settings.blob_dir.resolve())
+        else:
+            env.pop("SDP_BLOB_DIR", None)
     env.update(extra or {})
     return env
 
