@@ -150,3 +150,37 @@ def test_validation_runs_in_a_child_whose_memory_is_bounded(db_url: str, tmp_pat
     assert grew_mb < 300, f"the API process grew by {grew_mb:.0f} MB"
     assert not any(p.is_file() for p in (settings.blob_root / "tmp").iterdir())
     shutil.rmtree(tmp_path / "data", ignore_errors=True)
+
+
+def test_migration_0004_keeps_a_dataset_stored_in_the_database(tmp_path: Path) -> None:
+    """A registry at 0003 with a dataset row holding its bytes, upgraded to 0004: it reads as before."""
+    from sqlalchemy import create_engine, text
+
+    from service.db import upgrade
+
+    url = f"sqlite:///{tmp_path / 'registry.db'}"
+    upgrade(url, "0003")
+    data = demos_hdf5(3)
+    sha = hashlib.sha256(data).hexdigest()
+    engine = create_engine(url)
+    with engine.begin() as conn:
+        conn.execute(
+            text(
+                "INSERT INTO datasets (sha256, filename, size_bytes, n_demos, n_samples, obs_dims, action_dim, "
+                "env_args, data, created_at) VALUES (:sha, 'old.hdf5', :size, 6, 180, '{}', 7, '{}', :data, "
+                "'2026-01-01 00:00:00')"
+            ),
+            {"sha": sha, "size": len(data), "data": data},
+        )
+    engine.dispose()
+    upgrade(url)
+    reg = Registry.from_url(url, blob_dir=tmp_path / "blobs")
+    try:
+        assert row(reg, sha).stored_in == "database"
+        assert reg.dataset_bytes(sha) == data
+        assert reg.dataset_demos(sha).n_samples == 180
+        new = reg.add_dataset(demos_hdf5(4), "new.hdf5")  # a new upload goes to the store beside it
+        assert row(reg, new.sha256).stored_in == "store" and reg.store is not None
+        assert reg.store.exists(new.sha256)
+    finally:
+        reg.dispose()
