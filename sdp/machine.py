@@ -2,7 +2,8 @@
 
 Golden actions are bit-exact only on the platform that computed them: the CPU vendor and ISA pick
 the BLAS kernels (AMD and Intel round some GEMMs differently), and torch and BLAS versions change
-kernels between releases. A golden is stored with the signature of the machine that made it, so a
+kernels between releases, and so does the MoE inference kernel in use (sdp.kernels: native, or the
+torch fallback where no C compiler is found). A golden is stored with the signature of the machine that made it, so a
 difference against it can be read as a cross-platform number or as a real change.
 """
 
@@ -41,7 +42,10 @@ def _blas() -> str:
 
 @functools.cache
 def platform_signature() -> dict[str, Any]:
-    """{"cpu_vendor", "isa", "cpu_capability", "torch", "blas", "sdp"} of this process's machine."""
+    """{"cpu_vendor", "isa", "cpu_capability", "torch", "blas", "sdp", "moe_kernel"} of this process's
+    machine."""
+    from sdp import kernels
+
     return {
         "cpu_vendor": _cpu_vendor(),
         "isa": platform.machine(),
@@ -49,6 +53,7 @@ def platform_signature() -> dict[str, Any]:
         "torch": torch.__version__,
         "blas": _blas(),
         "sdp": sdp.__version__,
+        "moe_kernel": kernels.kernel_name(),
     }
 
 

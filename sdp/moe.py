@@ -11,6 +11,10 @@
   gives eq. 2 exactly.
 - Dispatch is sparse: each token is copied to K expert rows, rows are grouped by expert, and each
   bank computes only the rows routed to it. Work per token is K expert evaluations, whatever the pool.
+- Inference (grad disabled) runs the whole layer's dispatch as one native call (sdp.kernels.moe_rows)
+  whatever the number of distinct experts, exact by construction: a row's result depends on that
+  row and its expert only. The experts are packed once per bank for it, and cached until a weight
+  changes. Without a C compiler it falls back to a torch loop per distinct expert (also exact).
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from sdp import kernels
 from sdp.nn import addmm_rows, rows_matmul
 
 
@@ -144,6 +149,8 @@ class MoELayer(nn.Module):
         self.routers = nn.ModuleDict()
         self._plans: dict[str, list[tuple[int, int, int]]] = {}
         self._stack_cache: dict[str, tuple[tuple, tuple[Tensor, ...]]] = {}
+        self._packed: dict[int, tuple[tuple, kernels.PackedExperts]] = {}  # id(bank) -> (key, packed)
+        self._tables: dict[str, tuple[tuple, kernels.ExpertTable]] = {}  # task -> (key, table)
 
     # -- structure -------------------------------------------------------------------------------
     def expert_ids(self) -> list[int]:
@@ -157,9 +164,19 @@ class MoELayer(nn.Module):
         # Pool order is id order, whatever order stages finish in (the registry hands out ids).
         pos = sum(1 for b in self.banks if b.ids[0] < bank.ids[0])
         self.banks.insert(pos, bank)
-        self._plans.clear()
-        self._stack_cache.clear()
+        self.clear_caches()
         return bank
+
+    def clear_caches(self, task: str | None = None) -> None:
+        """Forget the inference caches (of one task's router, or all of them)."""
+        if task is None:
+            self._plans.clear()
+            self._stack_cache.clear()
+            self._packed.clear()
+            self._tables.clear()
+        else:
+            for cache in (self._plans, self._stack_cache, self._tables):
+                cache.pop(task, None)
 
     def bank_of(self, expert_id: int) -> ExpertBank:
         for b in self.banks:
@@ -173,8 +190,7 @@ class MoELayer(nn.Module):
             raise ValueError(f"a router needs at least top_k={self.top_k} candidates, got {len(candidates)}")
         router = router if router is not None else Router(self.d, candidates)
         self.routers[task] = router
-        self._plans.pop(task, None)
-        self._stack_cache.pop(task, None)
+        self.clear_caches(task)
         return router
 
     def _check_candidates(self, candidates: list[int]) -> None:
@@ -236,15 +252,42 @@ class MoELayer(nn.Module):
             self._stack_cache[task] = hit
         return hit[1]  # type: ignore[return-value]
 
+    def _table(self, task: str) -> kernels.ExpertTable:
+        """The router's candidate experts for the native kernel: each bank packed once (shared by
+        every task that uses it), cached until one of its weights changes."""
+        packed = []
+        for bi, _, _ in self._plan(task):
+            bank = self.banks[bi]
+            params = (bank.w1, bank.b1, bank.w2, bank.b2)
+            key = tuple((id(p), p._version) for p in params)
+            hit = self._packed.get(id(bank))
+            if hit is None or hit[0] != key:
+                hit = (key, kernels.pack_experts(*params))
+                self._packed[id(bank)] = hit
+            packed.append(hit)
+        key = tuple(id(p) for _, p in packed)
+        table = self._tables.get(task)
+        if table is None or table[0] != key:
+            table = (key, kernels.ExpertTable.of([p for _, p in packed], self.d, self.h))
+            self._tables[task] = table
+        return table[1]
+
     def _dispatch(self, xf: Tensor, idx: Tensor, gate: Tensor, task: str) -> Tensor:
         if torch.is_grad_enabled():
             return self._dispatch_grouped(xf, idx, gate, task)
+        if xf.device.type == "cpu" and xf.dtype == torch.float32 and kernels.available():
+            N, K = idx.shape
+            COUNTER.tokens += N
+            COUNTER.routed_rows += N * K
+            COUNTER.computed_rows += N * K
+            return kernels.moe_rows(xf, idx, gate, self._table(task))
         return self._dispatch_rows(xf, idx, gate, task)
 
     def _dispatch_rows(self, xf: Tensor, idx: Tensor, gate: Tensor, task: str) -> Tensor:
-        """Inference: rows grouped by expert, each expert's rows through `rows_matmul`, so that a
-        row's result depends on that row only (see sdp/nn.py): a micro-batched request returns
-        exactly what it returns alone."""
+        """Inference without the native kernel (no C compiler, another device or dtype): rows
+        grouped by expert, each expert's rows through `rows_matmul`, so that a row's result depends
+        on that row only (see sdp/nn.py): a micro-batched request returns exactly what it returns
+        alone. One loop step per distinct expert."""
         N, d = xf.shape
         K = idx.shape[1]
         w1, b1, w2, b2 = self._stacked(task)

@@ -118,8 +118,7 @@ def add_task(
 def _drop_task(policy: SparseDiffusionPolicy, task: str) -> None:
     for layer in policy.moe_layers:
         del layer.routers[task]
-        layer._plans.pop(task, None)
-        layer._stack_cache.pop(task, None)
+        layer.clear_caches(task)
     del policy.denoiser.obs_encoders[task]
     del policy.normalizers[task]
     del policy.tasks[task]

@@ -9,7 +9,7 @@ from sdp.machine import platform_signature, same_platform
 
 def test_the_signature_names_cpu_isa_torch_and_blas() -> None:
     sig = platform_signature()
-    assert set(sig) == {"cpu_vendor", "isa", "cpu_capability", "torch", "blas", "sdp"}
+    assert set(sig) == {"cpu_vendor", "isa", "cpu_capability", "torch", "blas", "sdp", "moe_kernel"}
     assert sig["torch"] == torch.__version__ and sig["isa"] and sig["blas"] != ""
     assert all(isinstance(v, str) and v for v in sig.values())
 

@@ -1,0 +1,175 @@
+"""Native CPU kernels, compiled on first use and called through ctypes.
+
+`moe_rows` is the MoE layer's inference dispatch (sdp/moe.py) in one call per layer, whatever the
+number of distinct experts the rows go to. Its source, moe_rows.c, is plain C with no torch headers:
+it builds in well under a second with the system C compiler (`cc`, or $CC) and needs nothing from
+outside the package index. The shared object is cached under $SDP_KERNEL_CACHE (default
+~/.cache/sdp/kernels), keyed by the source, the flags, the compiler and this CPU's flags, since it is
+built with -march=native.
+
+Without a compiler, or with SDP_NATIVE_KERNELS=0, `available()` is False and the MoE layer runs its
+torch loop instead. The two give different last bits, so the kernel in use is part of the platform
+signature that goldens are stored with (sdp/machine.py).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import os
+import re
+import shutil
+import subprocess
+import sysconfig
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+SOURCE = Path(__file__).with_name("moe_rows.c")
+FLAGS = ["-O3", "-march=native", "-ffp-contract=fast", "-std=gnu11", "-fPIC", "-shared"]
+VERSION = "v1"  # bump when moe_rows.c changes its arithmetic
+CALLS = {"moe_rows": 0}  # native calls made, for tests that count dispatches
+
+
+def _compiler() -> str | None:
+    cc = os.environ.get("CC") or (sysconfig.get_config_var("CC") or "cc").split()[0]
+    return shutil.which(cc) or shutil.which("cc") or shutil.which("gcc")
+
+
+def _cpu_flags() -> str:
+    try:
+        text = Path("/proc/cpuinfo").read_text(errors="replace")
+    except OSError:
+        return ""
+    m = re.search(r"^(?:flags|Features)\s*:\s*(.+)$", text, re.MULTILINE)
+    return m.group(1).strip() if m else ""
+
+
+def _build(cc: str) -> Path:
+    version = subprocess.run([cc, "--version"], capture_output=True, text=True, check=True).stdout
+    key = hashlib.sha256(
+        "\0".join([SOURCE.read_text(), " ".join(FLAGS), version, _cpu_flags()]).encode()
+    ).hexdigest()[:16]
+    cache = Path(os.environ.get("SDP_KERNEL_CACHE") or Path.home() / ".cache" / "sdp" / "kernels")
+    target = cache / f"moe_rows-{key}.so"
+    if target.exists():
+        return target
+    cache.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=cache)  # build aside, then rename: safe for racing processes
+    os.close(fd)
+    try:
+        subprocess.run([cc, *FLAGS, str(SOURCE), "-o", tmp, "-lm"], check=True, capture_output=True)
+        os.replace(tmp, target)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return target
+
+
+@functools.cache
+def _lib() -> ctypes.CDLL | None:
+    if os.environ.get("SDP_NATIVE_KERNELS", "1") == "0":
+        return None
+    cc = _compiler()
+    if cc is None:
+        return None
+    try:
+        lib = ctypes.CDLL(str(_build(cc)))
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    fn = lib.sdp_moe_rows
+    fn.restype = ctypes.c_int
+    fn.argtypes = [ctypes.c_void_p] * 8 + [ctypes.c_int64] * 7
+    lib.sdp_moe_block.restype = ctypes.c_int
+    return lib
+
+
+def available() -> bool:
+    """Whether the native MoE kernel is built and loaded (on first call, this builds it)."""
+    return _lib() is not None
+
+
+def kernel_name() -> str:
+    """The MoE inference kernel this process uses: 'native-<isa>-v1' or 'torch'."""
+    if not available():
+        return "torch"
+    return f"native-{'avx512' if 'avx512f' in _cpu_flags().split() else 'vec'}-{VERSION}"
+
+
+@dataclass(frozen=True)
+class PackedExperts:
+    """E experts' weights in the kernel's layout: each matrix in column blocks of `block` floats,
+    (E, n_blocks, n_in, block), zero padded, so that the kernel reads a block as one stream."""
+
+    w1: Tensor  # (E, nb1, d, block)
+    b1: Tensor  # (E, nb1 * block)
+    w2: Tensor  # (E, nb2, h, block)
+    b2: Tensor  # (E, nb2 * block)
+
+    def addresses(self) -> Tensor:
+        """(4, E) int64: where each expert's w1, b1, w2, b2 start."""
+        rows = []
+        for t in (self.w1, self.b1, self.w2, self.b2):
+            step = t[0].numel() * t.element_size()
+            rows.append(t.data_ptr() + step * torch.arange(t.shape[0], dtype=torch.int64))
+        return torch.stack(rows)
+
+
+@dataclass(frozen=True)
+class ExpertTable:
+    """The candidate experts of one router, as the kernel takes them: (4, C) addresses into packed
+    banks (no copy of the weights per task), and the banks, kept alive while the table is."""
+
+    addresses: Tensor  # (4, C) int64
+    banks: tuple[PackedExperts, ...]
+    d: int
+    h: int
+
+    @classmethod
+    def of(cls, banks: list[PackedExperts], d: int, h: int) -> ExpertTable:
+        return cls(torch.cat([b.addresses() for b in banks], dim=1).contiguous(), tuple(banks), d, h)
+
+
+def _pack(w: Tensor, b: Tensor, block: int) -> tuple[Tensor, Tensor]:
+    E, n_in, n_out = w.shape
+    nb = -(-n_out // block)
+    pad = nb * block - n_out
+    wp = F.pad(w.float(), (0, pad)).view(E, n_in, nb, block).permute(0, 2, 1, 3).contiguous()
+    return wp, F.pad(b.float(), (0, pad)).contiguous()
+
+
+def pack_experts(w1: Tensor, b1: Tensor, w2: Tensor, b2: Tensor) -> PackedExperts:
+    """w1 (E, d, h), b1 (E, h), w2 (E, h, d), b2 (E, d) -> the kernel's layout (a copy)."""
+    lib = _lib()
+    assert lib is not None, "native kernels are not available (see sdp.kernels.available)"
+    block = int(lib.sdp_moe_block())
+    with torch.no_grad():
+        w1p, b1p = _pack(w1.detach(), b1.detach(), block)
+        w2p, b2p = _pack(w2.detach(), b2.detach(), block)
+    return PackedExperts(w1p, b1p, w2p, b2p)
+
+
+def moe_rows(x: Tensor, idx: Tensor, gate: Tensor, experts: ExpertTable) -> Tensor:
+    """x (N, d), idx (N, K) candidate index of each routed row, gate (N, K) -> (N, d): for each
+    row, sum_k gate[n, k] * expert_idx[n, k](x[n]). float32 CPU tensors; one native call."""
+    lib = _lib()
+    assert lib is not None, "native kernels are not available (see sdp.kernels.available)"
+    N, d = x.shape
+    K = idx.shape[1]
+    e = experts
+    x, idx, gate = x.float().contiguous(), idx.long().contiguous(), gate.float().contiguous()
+    y = torch.empty(N, d, dtype=torch.float32)
+    a = e.addresses.data_ptr()
+    C = e.addresses.shape[1]
+    nb1, nb2 = e.banks[0].w1.shape[1], e.banks[0].w2.shape[1]
+    rc = lib.sdp_moe_rows(x.data_ptr(), idx.data_ptr(), gate.data_ptr(), a, a + 8 * C, a + 16 * C, a + 24 * C,
+                          y.data_ptr(), N, K, C, d, e.h, nb1, nb2)  # fmt: skip
+    if rc != 0:
+        raise RuntimeError("sdp_moe_rows failed: an expert index out of range, or out of memory")
+    CALLS["moe_rows"] += 1
+    return y

@@ -1,0 +1,168 @@
+/* The MoE layer's inference dispatch in one call: every routed row through its own expert's MLP.
+
+   y[n] = sum_k gate[n, k] * (gelu(x[n] @ w1[e] + b1[e]) @ w2[e] + b2[e]),  e = idx[n, k]
+
+   Exactness by construction: each routed row has its own accumulators, and every output element
+   is summed over the input dimension in ascending order with the same instruction sequence,
+   whatever else is in the batch. Rows that share an expert are computed together in tiles of up
+   to TR rows (the expert's weights are read once per tile, not once per row); the tile height
+   changes how many rows share a weight load, never a row's own operations. So a row's result
+   depends on that row and its expert only: a micro-batched request returns what it returns alone.
+
+   Plain C11 with GCC vector extensions (no torch headers): sdp/kernels/__init__.py compiles it
+   on first use and calls it through ctypes with raw float32 pointers. */
+
+#include <math.h>
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+
+#if defined(__AVX512F__)
+#define LANES 16
+#else
+#define LANES 8
+#endif
+typedef float vf __attribute__((vector_size(LANES * 4), aligned(4))); /* unaligned loads ok */
+
+#define TR 4 /* rows per tile */
+#define NV 4 /* vectors per output block: TR * NV accumulators stay in registers */
+#define JB (NV * LANES)
+
+static inline vf vload(const float *p) { return *(const vf *)p; }
+static inline void vstore(float *p, vf v) { *(vf *)p = v; }
+
+/* out[r][0:nb*JB] = bias + sum_{i ascending} in[r][i] * w[i][:], for tr <= TR rows. The weight is
+   packed in column blocks, wp (nb, n_in, JB), so that one block's reads are one sequential stream.
+   Each row has its own accumulators and the same instruction sequence whatever tr is: tr only
+   sets how many rows share each weight load. */
+static inline __attribute__((always_inline)) void tile_linear_n(const int tr, const float *const in[TR],
+                                                                const float *wp, const float *bias,
+                                                                int64_t n_in, int64_t nb, float *const out[TR]) {
+    for (int64_t b = 0; b < nb; b++) {
+        const float *wb = wp + b * n_in * JB;
+        vf acc[TR][NV];
+        for (int r = 0; r < tr; r++)
+            for (int v = 0; v < NV; v++) acc[r][v] = (vf){0};
+        for (int64_t i = 0; i < n_in; i++) {
+            vf wv[NV];
+            for (int v = 0; v < NV; v++) wv[v] = vload(wb + i * JB + v * LANES);
+            for (int r = 0; r < tr; r++) {
+                vf xb = (vf){0} + in[r][i];
+                for (int v = 0; v < NV; v++) acc[r][v] += xb * wv[v];
+            }
+        }
+        for (int r = 0; r < tr; r++)
+            for (int v = 0; v < NV; v++)
+                vstore(out[r] + b * JB + v * LANES, acc[r][v] + vload(bias + b * JB + v * LANES));
+    }
+}
+
+static void tile_linear(int tr, const float *const in[TR], const float *wp, const float *bias, int64_t n_in,
+                        int64_t nb, float *const out[TR]) {
+    switch (tr) { /* one specialisation per tile height, so the accumulators stay in registers */
+        case 1: tile_linear_n(1, in, wp, bias, n_in, nb, out); break;
+        case 2: tile_linear_n(2, in, wp, bias, n_in, nb, out); break;
+        case 3: tile_linear_n(3, in, wp, bias, n_in, nb, out); break;
+        default: tile_linear_n(TR, in, wp, bias, n_in, nb, out); break;
+    }
+}
+
+/* erf as a rational minimax approximation on [-4, 4] (Eigen's float erf), written once for vectors
+   and once for scalars (the tail) with the same operations; within a few float ulps of erff.
+   gelu(x) = x / 2 * (1 + erf(x / sqrt 2)), as torch's exact gelu. */
+#define ERF_BODY(T, x)                                          \
+    T x2 = x * x;                                               \
+    T p = x2 * -2.72614225801306e-10f + 2.77068142495902e-08f; \
+    p = x2 * p + -2.10102402082508e-06f;                        \
+    p = x2 * p + -5.69250639462346e-05f;                        \
+    p = x2 * p + -7.34990630326855e-04f;                        \
+    p = x2 * p + -2.95459980854025e-03f;                        \
+    p = x2 * p + -1.60960333262415e-02f;                        \
+    p = x * p;                                                  \
+    T q = x2 * -1.45660718464996e-05f + -2.13374055278905e-04f; \
+    q = x2 * q + -1.68282697438203e-03f;                        \
+    q = x2 * q + -7.37332916720468e-03f;                        \
+    q = x2 * q + -1.42647390514189e-02f;                        \
+    return p / q;
+
+typedef int32_t vi __attribute__((vector_size(LANES * 4)));
+
+static inline vf verf(vf x) {
+    vf lo = (vf){0} - 4.0f, hi = (vf){0} + 4.0f;
+    vi below = x < lo, above = x > hi;
+    x = (vf)(((vi)lo & below) | ((vi)x & ~below));
+    x = (vf)(((vi)hi & above) | ((vi)x & ~above));
+    ERF_BODY(vf, x)
+}
+
+static inline float serf(float x) {
+    x = x < -4.0f ? -4.0f : (x > 4.0f ? 4.0f : x);
+    ERF_BODY(float, x)
+}
+
+static void gelu_row(float *h, int64_t n) {
+    int64_t j = 0;
+    for (; j + LANES <= n; j += LANES) {
+        vf v = vload(h + j);
+        vstore(h + j, 0.5f * v * (1.0f + verf(v * 0.70710678118654752f)));
+    }
+    for (; j < n; j++) h[j] = 0.5f * h[j] * (1.0f + serf(h[j] * 0.70710678118654752f));
+}
+
+/* The column block width the packed weights use. */
+int sdp_moe_block(void) { return JB; }
+
+/* x (N, d), idx (N, K) int64 in [0, C), gate (N, K) -> y (N, d). Expert c's weights, packed in
+   column blocks of JB (zero padded), are at w1[c] (nb1, d, JB), b1[c] (nb1 * JB), w2[c] (nb2, h, JB),
+   b2[c] (nb2 * JB), with nb1 * JB >= h and nb2 * JB >= d. All float32, contiguous.
+   Returns 0, or -1 on a bad index or no memory. */
+int sdp_moe_rows(const float *x, const int64_t *idx, const float *gate, const float *const *w1,
+                 const float *const *b1, const float *const *w2, const float *const *b2, float *y, int64_t N,
+                 int64_t K, int64_t C, int64_t d, int64_t h, int64_t nb1, int64_t nb2) {
+    int64_t R = N * K, hp = nb1 * JB, dp = nb2 * JB;
+    for (int64_t r = 0; r < R; r++)
+        if (idx[r] < 0 || idx[r] >= C) return -1;
+    int64_t *start = calloc((size_t)C + 1, sizeof *start);
+    int64_t *fill = malloc((size_t)C * sizeof *fill);
+    int64_t *order = malloc((size_t)(R ? R : 1) * sizeof *order);
+    float *outs = malloc((size_t)(R ? R : 1) * d * sizeof *outs); /* (N*K, d), (token, k) order */
+    float *hid = malloc((size_t)TR * hp * sizeof *hid);
+    float *tmp = malloc((size_t)TR * dp * sizeof *tmp);
+    if (!start || !fill || !order || !outs || !hid || !tmp ) {
+        free(start), free(fill), free(order), free(outs), free(hid), free(tmp);
+        return -1;
+    }
+    /* counting sort of the routed rows by expert, stable */
+    for (int64_t r = 0; r < R; r++) start[idx[r] + 1]++;
+    for (int64_t c = 0; c < C; c++) start[c + 1] += start[c];
+    memcpy(fill, start, (size_t)C * sizeof *fill);
+    for (int64_t r = 0; r < R; r++) order[fill[idx[r]]++] = r;
+
+    for (int64_t c = 0; c < C; c++) {
+        const float *W1 = w1[c], *B1 = b1[c], *W2 = w2[c], *B2 = b2[c];
+        for (int64_t t = start[c]; t < start[c + 1]; t += TR) {
+            int tr = start[c + 1] - t < TR ? (int)(start[c + 1] - t) : TR;
+            const float *in[TR], *mid_in[TR];
+            float *mid[TR], *out[TR];
+            for (int s = 0; s < tr; s++) {
+                in[s] = x + (order[t + s] / K) * d;
+                mid[s] = hid + s * hp;
+                mid_in[s] = mid[s];
+                out[s] = tmp + s * dp;
+            }
+            tile_linear(tr, in, W1, B1, d, nb1, mid);
+            for (int s = 0; s < tr; s++) gelu_row(mid[s], h);
+            tile_linear(tr, mid_in, W2, B2, h, nb2, out);
+            for (int s = 0; s < tr; s++) memcpy(outs + order[t + s] * d, out[s], (size_t)d * sizeof *outs);
+        }
+    }
+    for (int64_t n = 0; n < N; n++) { /* combine in k order */
+        float *yn = y + n * d;
+        const float *o = outs + n * K * d;
+        for (int64_t j = 0; j < d; j++) yn[j] = gate[n * K] * o[j];
+        for (int64_t k = 1; k < K; k++)
+            for (int64_t j = 0; j < d; j++) yn[j] += gate[n * K + k] * o[k * d + j];
+    }
+    free(start), free(fill), free(order), free(outs), free(hid), free(tmp);
+    return 0;
+}

@@ -1,0 +1,96 @@
+"""The native MoE inference kernel (sdp.kernels): one call per layer whatever the number of distinct
+experts, the same numbers as the experts' definition, and exact per row."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch.profiler import ProfilerActivity, profile
+
+from sdp import kernels
+from sdp.moe import MoELayer
+from tests.needs import missing_service
+from tests.sdp.test_moe import dense_reference
+
+
+@pytest.fixture(autouse=True)
+def _native() -> None:
+    if not kernels.available():
+        missing_service("the native MoE kernel did not build (no C compiler, or SDP_NATIVE_KERNELS=0)")
+
+
+def spread_layer(pool: int, banks: int = 1, d: int = 128, h: int = 256) -> MoELayer:
+    """A layer whose router spreads tokens over the whole pool, as a new task's router may."""
+    torch.manual_seed(0)
+    layer = MoELayer(d=d, h=h, top_k=2)
+    per = pool // banks
+    for b in range(banks):
+        layer.add_bank(list(range(b * per, (b + 1) * per)))
+    layer.add_router("t", layer.expert_ids())
+    with torch.no_grad():
+        layer.routers["t"].weight.normal_(0, 1.0)
+        for bank in layer.banks:
+            for p in bank.parameters():
+                p.normal_(0, 0.05)
+    return layer
+
+
+def dispatch_ops(layer: MoELayer, x: torch.Tensor) -> tuple[int, int, int]:
+    """(aten ops, native kernel calls, distinct experts) of one inference dispatch of the layer."""
+    xf = x.reshape(-1, x.shape[-1])
+    with torch.inference_mode():
+        gate, idx = (xf @ layer.routers["t"].weight).softmax(-1).topk(layer.top_k, dim=-1)
+        layer._dispatch(xf, idx, gate, "t")  # warm: packs the experts once
+        for _ in range(2):  # the second profile: the first one counts the profiler's own start
+            calls = kernels.CALLS["moe_rows"]
+            with profile(activities=[ProfilerActivity.CPU]) as prof:
+                layer._dispatch(xf, idx, gate, "t")
+    aten = sum(e.count for e in prof.key_averages() if e.key.startswith("aten::"))
+    return aten, kernels.CALLS["moe_rows"] - calls, len(idx.unique())
+
+
+def test_inference_dispatch_makes_the_same_calls_whatever_the_distinct_experts() -> None:
+    x = torch.randn(4, 10, 128)  # 40 tokens, 80 routed rows
+    (a8, n8, e8), (a64, n64, e64), (a64b, n64b, e64b) = (
+        dispatch_ops(spread_layer(pool, banks), x) for pool, banks in ((8, 1), (64, 1), (64, 4))
+    )
+    assert e8 == 8 and e64 > 30 and e64b > 30  # the pools really route to that many experts
+    assert n8 == n64 == n64b == 1  # one native dispatch per layer
+    assert a8 == a64 == a64b  # and the same torch ops around it, whatever the pool or its banks
+    layer = spread_layer(64, 4)
+    with torch.inference_mode():  # the layer's forward goes through it: one call per forward
+        calls = kernels.CALLS["moe_rows"]
+        layer(x, "t")
+    assert kernels.CALLS["moe_rows"] - calls == 1
+
+
+def test_native_dispatch_equals_every_expert_evaluated() -> None:
+    layer = spread_layer(16, banks=2, d=32, h=48)  # widths that are not multiples of the kernel's block
+    x = torch.randn(3, 10, 32)
+    with torch.no_grad():
+        fast = layer(x, "t")
+    torch.testing.assert_close(fast, dense_reference(layer, x, "t"), atol=1e-5, rtol=1e-5)
+
+
+def test_native_rows_do_not_depend_on_the_batch_and_match_the_torch_loop(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    layer = spread_layer(64, banks=4)
+    x = torch.randn(33, 10, 128)
+    with torch.inference_mode():
+        together = layer(x, "t")
+        alone = torch.cat([layer(x[i : i + 1], "t") for i in range(33)])
+        monkeypatch.setattr(kernels, "available", lambda: False)
+        loop = layer(x, "t")
+    assert torch.equal(together, alone)
+    torch.testing.assert_close(together, loop, atol=1e-5, rtol=1e-5)
+
+
+def test_packed_experts_follow_weight_changes() -> None:
+    layer = spread_layer(8)
+    x = torch.randn(1, 10, 128)
+    with torch.no_grad():
+        before = layer(x, "t")
+        layer.banks[0].b2.add_(1.0)  # every expert's output bias: every token's output moves by 1
+        after = layer(x, "t")
+    torch.testing.assert_close(after, before + 1.0, atol=1e-5, rtol=1e-5)
