@@ -1,10 +1,17 @@
 """Per-chunk predict_action latency at batch 1 (DDIM steps as configured), vs expert-pool size.
 
-Compares, in one run with interleaved rounds (this machine is shared and noisy):
-- SDP (sparse dispatch) with 8, 16, 32 and 64 experts per layer;
+Compares, in one run with interleaved rounds (this machine is shared and noisy), medians:
+- SDP with 8, 16, 32 and 64 experts per layer (a router over the whole pool, spread as a new
+  task's may be), on the default inference path (sdp.kernels where they build);
 - the same SDP models with a compute-every-expert-and-mask dispatch (the naive MoE);
 - a dense model with the same active parameters (TCD, FFN width = top_k * expert_hidden);
-- the FLOP-bound time: the chunk's FLOPs at this machine's fp32 matmul peak, measured now.
+- what each change of the fast path bought (issue 17), on sdp-8, sdp-64 and dense: `torch` is the
+  path before it (torch ops only, the memory recomputed every DDIM step), then the native MoE
+  dispatch, native linear rows, the memory and cross-attention keys/values once per chunk, and
+  native attention (= the default);
+- the FLOP bound (the chunk's FLOPs at this machine's fp32 matmul peak, measured now) and a
+  memory bound (the weight bytes a chunk must read, from the routing it really did, at this
+  machine's single-core read bandwidth for a buffer larger than L2, measured now).
 
     python benchmarks/moe_dispatch.py [--rounds 15] [--threads 1] [--out benchmarks/results]
 """
@@ -12,8 +19,11 @@ Compares, in one run with interleaved rounds (this machine is shared and noisy):
 from __future__ import annotations
 
 import argparse
+import functools
 import json
+import os
 import platform
+import re
 import statistics
 import time
 from pathlib import Path
@@ -21,9 +31,10 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
+from sdp import kernels
 from sdp.baselines import TCDPolicy
 from sdp.config import ModelConfig, TaskSpec
-from sdp.moe import MoELayer
+from sdp.moe import MoELayer, RoutingRecord
 from sdp.normalizer import Normalizer
 from sdp.policy import SparseDiffusionPolicy
 from sdp.stages import Stage, add_task
@@ -108,59 +119,159 @@ def scheduler_step_us(n: int = 2000) -> dict[str, float]:
     return out
 
 
+def cpu_model() -> str:
+    try:
+        m = re.search(r"^model name\s*:\s*(.+)$", Path("/proc/cpuinfo").read_text(), re.MULTILINE)
+    except OSError:
+        m = None
+    return m.group(1).strip() if m else (platform.processor() or platform.machine())
+
+
+def read_bandwidth(mib: int = 64, seconds: float = 0.3) -> float:
+    """Bytes/s one thread reads from a buffer larger than L2 (summing it)."""
+    a = torch.ones(mib * 2**20 // 4)
+    a.sum()
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        a.sum()
+        n += 1
+    return a.numel() * 4 * n / (time.perf_counter() - t0)
+
+
+def chunk_bytes(pol: SparseDiffusionPolicy, obs: dict[str, torch.Tensor]) -> float:
+    """Weight bytes one predict_action must read at least: every shared weight once per DDIM step,
+    and each step's distinct experts in each layer (from the routing of a real call) once."""
+    shared = sum(p.numel() for n, p in pol.denoiser.named_parameters() if ".banks." not in n) * 4
+    steps = pol.cfg.num_inference_steps
+    if not pol.moe_layers:
+        return float(shared * steps)
+    rec = RoutingRecord()
+    pol.predict_action(obs, "t", generator=torch.Generator().manual_seed(0), record=rec)
+    per_expert = sum(p[0].numel() for p in pol.moe_layers[0].banks[0].parameters()) * 4
+    experts = sum(len(c.unique()) for c in rec.choices) * per_expert  # one entry per (step, layer)
+    return float(shared * steps + experts)
+
+
+def predict_stepwise(
+    pol: SparseDiffusionPolicy, obs: dict[str, torch.Tensor], task: str, generator: torch.Generator
+) -> torch.Tensor:
+    """predict_action as it was before the memory was computed once: the whole denoiser each step."""
+    cfg = pol.cfg
+    with torch.inference_mode():
+        o = pol.obs_tensor(obs, task)
+        x = torch.randn((o.shape[0], cfg.horizon, cfg.action_dim), generator=generator)
+        for t in pol.schedule.ddim_timesteps(cfg.num_inference_steps):
+            eps = pol.denoiser(x, torch.full((o.shape[0],), t, dtype=torch.long), o, task)
+            x = pol.schedule.ddim_step(eps, t, x, cfg.num_inference_steps)
+    return x
+
+
+# (arm, native kinds enabled, memory once per chunk): each change of issue 17 in turn
+ABLATION = [
+    ("torch", set(), False),
+    ("+moe kernel", {"moe"}, False),
+    ("+linear kernel", {"moe", "linear"}, False),
+    ("+memory once", {"moe", "linear"}, True),
+    ("+attention kernel", {"moe", "linear", "attention"}, True),
+]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--rounds", type=int, default=15, help="interleaved rounds; each times every model")
-    ap.add_argument("--calls", type=int, default=5, help="predict_action calls per model per round")
+    ap.add_argument("--rounds", type=int, default=15, help="interleaved rounds; each times every arm")
+    ap.add_argument("--calls", type=int, default=5, help="predict_action calls per arm per round")
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads (serving default: 1)")
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results"), help="folder for the JSON")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    native = set(kernels.ENABLED) if kernels.available() else set()
 
-    models: dict[str, tuple[SparseDiffusionPolicy, bool]] = {}
+    pols = {f"sdp-{P}": make(SparseDiffusionPolicy, ModelConfig(n_experts=P)) for P in POOLS}
+    pols["dense"] = make(TCDPolicy, ModelConfig())
+    # arm name -> (policy, dispatch: "sparse" | "all", native kinds, memory once)
+    arms: dict[str, tuple[SparseDiffusionPolicy, str, set[str], bool]] = {}
     for P in POOLS:
-        cfg = ModelConfig(n_experts=P)
-        models[f"sdp-{P}"] = (make(SparseDiffusionPolicy, cfg), False)
-        models[f"all-experts-{P}"] = (models[f"sdp-{P}"][0], True)
-    models["dense"] = (make(TCDPolicy, ModelConfig()), False)
+        arms[f"sdp-{P}"] = (pols[f"sdp-{P}"], "sparse", native, True)
+        arms[f"all-experts-{P}"] = (pols[f"sdp-{P}"], "all", native, True)
+    arms["dense"] = (pols["dense"], "sparse", native, True)
+    for base in ("sdp-8", "sdp-64", "dense"):
+        for name, kinds, once in ABLATION[:-1]:  # the last one is the default path, timed above
+            if kinds <= native:
+                arms[f"{base} {name}"] = (pols[base], "sparse", kinds, once)
     obs = {k: torch.randn(1, 2, d) for k, d in OBS.items()}
-    times: dict[str, list[float]] = {k: [] for k in models}
+    times: dict[str, list[float]] = {k: [] for k in arms}
     original = MoELayer._dispatch
-    peaks = []
+    peaks, bws = [], []
     for _ in range(args.rounds):
         peaks.append(matmul_peak(0.3))
-        for name, (pol, naive) in models.items():
-            MoELayer._dispatch = compute_all_dispatch if naive else original  # type: ignore[method-assign]
+        bws.append(read_bandwidth())
+        for name, (pol, dispatch, kinds, once) in arms.items():
+            MoELayer._dispatch = compute_all_dispatch if dispatch == "all" else original  # type: ignore[method-assign]
+            kernels.ENABLED = set(kinds)
             g = torch.Generator().manual_seed(0)
-            pol.predict_action(obs, "t", generator=g)  # warm
+            call = pol.predict_action if once else functools.partial(predict_stepwise, pol)
+            call(obs, "t", generator=g)  # warm (packs weights for this arm's kernels)
             t0 = time.perf_counter()
             for _ in range(args.calls):
-                pol.predict_action(obs, "t", generator=g)
+                call(obs, "t", generator=g)
             times[name].append((time.perf_counter() - t0) / args.calls)
     MoELayer._dispatch = original  # type: ignore[method-assign]
+    kernels.ENABLED = native
 
     med = {k: statistics.median(v) for k, v in times.items()}
-    peak = statistics.median(peaks)
+    peak, bw = statistics.median(peaks), statistics.median(bws)
     flops = chunk_flops(ModelConfig(), sum(OBS.values()))
     bound = flops / peak
+    mem_bound = {k: chunk_bytes(p, obs) / bw for k, p in pols.items()}
     rows = []
     for name, t in med.items():
-        rows.append({"model": name, "ms": t * 1e3, "vs_dense": t / med["dense"], "vs_flop_bound": t / bound})
+        base = name.split()[0]
+        roof = max(bound, mem_bound[base]) if not name.startswith("all-") else None
+        rows.append(
+            {
+                "model": name,
+                "ms": t * 1e3,
+                "vs_dense": t / med["dense"],
+                "vs_flop_bound": t / bound,
+                "vs_roofline": t / roof if roof else None,
+            }
+        )
     ratios = {
         "pool_64_over_8": med["sdp-64"] / med["sdp-8"],
         "pool_max_spread": max(med[f"sdp-{P}"] for P in POOLS) / min(med[f"sdp-{P}"] for P in POOLS),
         "sdp8_over_dense": med["sdp-8"] / med["dense"],
+        "sdp8_over_flop_bound": med["sdp-8"] / bound,
+        "sdp8_over_roofline": med["sdp-8"] / max(bound, mem_bound["sdp-8"]),
         "all_experts_64_over_sparse_64": med["all-experts-64"] / med["sdp-64"],
     }
+    for base in ("sdp-8", "sdp-64", "dense"):
+        if f"{base} torch" in med:
+            ratios[f"{base}_torch_over_fast"] = med[f"{base} torch"] / med[base]
+    if "sdp-64 torch" in med and "sdp-8 torch" in med:
+        ratios["pool_64_over_8_torch"] = med["sdp-64 torch"] / med["sdp-8 torch"]
+        ratios["sdp8_over_dense_torch"] = med["sdp-8 torch"] / med["dense torch"]
+    machine = {
+        "cpu": cpu_model(),
+        "cores": os.cpu_count(),
+        "threads": args.threads,
+        "kernels": kernels.kernel_name(),
+        "load_avg_1m": os.getloadavg()[0],
+    }
     print(
-        f"predict_action, batch 1, {ModelConfig().num_inference_steps} DDIM steps, torch threads {args.threads}"
+        f"predict_action, batch 1, {ModelConfig().num_inference_steps} DDIM steps, torch threads {args.threads}, "
+        f"{machine['cpu']}, kernels {machine['kernels']}, load {machine['load_avg_1m']:.1f}"
     )
     print(
-        f"fp32 matmul peak {peak / 1e9:.1f} GFLOP/s; chunk {flops / 1e6:.1f} MFLOP -> bound {bound * 1e3:.3f} ms\n"
+        f"fp32 matmul peak {peak / 1e9:.1f} GFLOP/s; chunk {flops / 1e6:.1f} MFLOP -> FLOP bound {bound * 1e3:.3f} ms; "
+        f"read bandwidth {bw / 1e9:.1f} GB/s -> memory bound sdp-8 {mem_bound['sdp-8'] * 1e3:.2f} ms, "
+        f"sdp-64 {mem_bound['sdp-64'] * 1e3:.2f} ms, dense {mem_bound['dense'] * 1e3:.2f} ms\n"
     )
-    print("| model | ms / chunk | x dense | x FLOP bound |\n|---|---|---|---|")
+    print(
+        "| model | ms / chunk | x dense | x FLOP bound | x max(FLOP, memory) bound |\n|---|---|---|---|---|"
+    )
     for r in rows:
-        print(f"| {r['model']} | {r['ms']:.2f} | {r['vs_dense']:.2f} | {r['vs_flop_bound']:.1f} |")
+        roof = f"{r['vs_roofline']:.1f}" if r["vs_roofline"] else "-"
+        print(f"| {r['model']} | {r['ms']:.2f} | {r['vs_dense']:.2f} | {r['vs_flop_bound']:.1f} | {roof} |")
     print()
     for k, v in ratios.items():
         print(f"{k}: {v:.3f}")
@@ -169,16 +280,18 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     result = {
         "benchmark": "moe_dispatch",
-        "machine": {"cpu": platform.processor() or platform.machine(), "threads": args.threads},
+        "machine": machine,
         "torch": torch.__version__,
         "rounds": args.rounds,
         "calls": args.calls,
         "matmul_peak_gflops": peak / 1e9,
+        "read_bandwidth_gbs": bw / 1e9,
         "chunk_mflop": flops / 1e6,
+        "memory_bound_ms": {k: v * 1e3 for k, v in mem_bound.items()},
         "rows": rows,
         "ratios": ratios,
         "ddim_step_us": sched,
-        "goals": {"pool_max_spread": "<= 1.05", "sdp8_over_dense": "<= 1.15"},
+        "goals": {"pool_64_over_8": "<= 1.05", "sdp8_over_dense": "<= 1.15", "sdp8_over_flop_bound": "<= 3"},
     }
     (args.out / "moe_dispatch.json").write_text(json.dumps(result, indent=2))
 

@@ -53,6 +53,14 @@ class TCDDenoiser(Denoiser):
         self.task_emb[spec.name] = nn.Parameter(torch.randn(1, 1, self.cfg.n_emb) * 0.02)
         return super().add_obs_encoder(spec)
 
+    def fixed_tokens(self, obs: Tensor, task: str) -> Tensor:
+        """[task token, obs tokens] (B, 1+To, d): the memory after the time token."""
+        o_tok = self.obs_encoders[task](obs)  # (B, To, d)
+        return torch.cat([self.task_emb[task].expand(o_tok.shape[0], 1, -1).to(o_tok.dtype), o_tok], dim=1)
+
+    def task_norms(self, task: str) -> Tensor | None:
+        return None  # TCD runs the shared norms for every task
+
     def forward(
         self,
         sample: Tensor,

@@ -7,6 +7,8 @@ projection), so tasks may observe different things. Everything else here is the 
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from torch import Tensor, nn
 
@@ -75,6 +77,30 @@ class DecoderBlock(nn.Module):
         x = x + self.drop(self.moe(adapt(self.ln3(x), norms, 2), task, aux, record))
         return x
 
+    def step(self, x: Tensor, mem_kv: Tensor, task: str, cond: Condition, norms: Tensor | None) -> Tensor:
+        """Inference: `forward` with the cross-attention keys and values given, mem_kv (B, 1+To, 2d)."""
+        h = adapt(self.ln1(x), norms, 0)
+        x = x + self.self_attn.attend(h, self.self_attn.kv(h), cond.self_bias)
+        x = x + self.cross_attn.attend(adapt(self.ln2(x), norms, 1), mem_kv, cond.mem_bias)
+        return x + self.moe(adapt(self.ln3(x), norms, 2), task, None, cond.record)
+
+
+@dataclass
+class Condition:
+    """Inference: what a chunk's denoising steps share, computed once (`Denoiser.condition`)."""
+
+    task: str
+    mem_kv: list[list[Tensor]]  # [step][layer] (B, S, 2d): cross-attention keys and values
+    self_bias: Tensor  # (H, H) additive causal mask (0 or -inf)
+    mem_bias: Tensor  # (H, S) additive memory mask
+    norms: Tensor | None  # the task's norm adapters, (3 n_layer + 1, 2, d), or None
+    record: RoutingRecord | None = None
+
+
+def additive(mask: Tensor) -> Tensor:
+    """A boolean mask (True = may attend) as the 0 / -inf bias added to attention scores."""
+    return torch.zeros(mask.shape).masked_fill(~mask, float("-inf")).to(mask.device)
+
 
 def adapt(h: Tensor, norms: Tensor | None, i: int) -> Tensor:
     """h * (1 + scale_i) + shift_i, or h itself when the task has no norm adapters."""
@@ -117,6 +143,52 @@ class Denoiser(nn.Module):
         self.obs_encoders[spec.name] = enc
         return enc
 
+    # -- inference: the memory once per chunk, then the steps ----------------------------------------
+    def fixed_tokens(self, obs: Tensor, task: str) -> Tensor:
+        """The memory tokens after the time token, before cond_encoder: (B, To, d) obs tokens."""
+        return self.obs_encoders[task](obs)
+
+    def task_norms(self, task: str) -> Tensor | None:
+        return self.obs_encoders[task].norms
+
+    def condition(
+        self, obs: Tensor, task: str, timesteps: list[int], record: RoutingRecord | None = None
+    ) -> Condition:
+        """What does not depend on the noisy action, for a chunk denoised at `timesteps`.
+
+        cond_encoder and the cross-attention key/value projections act on each memory token on its
+        own, so the obs tokens go through them once per chunk, and the time tokens (which depend on
+        the step only, not on the request) once per chunk for all steps.
+        """
+        fixed = self.fixed_tokens(obs, task)  # (B, S-1, d)
+        B = fixed.shape[0]
+        fixed = self.cond_encoder(fixed + self.cond_pos_emb[:, 1:])  # (B, S-1, d)
+        ts = torch.tensor(timesteps, device=obs.device)
+        t_tok = self.time_emb(ts).unsqueeze(1).to(fixed.dtype)  # (steps, 1, d)
+        t_mem = self.cond_encoder(t_tok + self.cond_pos_emb[:, :1])  # (steps, 1, d)
+        kv = []
+        for block in self.blocks:
+            kv_f, kv_t = (
+                block.cross_attn.kv(fixed),
+                block.cross_attn.kv(t_mem),
+            )  # (B, S-1, 2d), (steps, 1, 2d)
+            kv.append([torch.cat([kv_t[i].expand(B, 1, -1), kv_f], dim=1) for i in range(len(timesteps))])
+        mem_kv = [list(per_step) for per_step in zip(*kv)]  # [step][layer] (B, S, 2d)
+        return Condition(
+            task, mem_kv, additive(self.self_mask), additive(self.mem_mask), self.task_norms(task), record
+        )
+
+    def step(self, sample: Tensor, i: int, cond: Condition) -> Tensor:
+        """Inference: the predicted noise (B, H, Da) for sample (B, H, Da) at the chunk's i-th step;
+        the same function as `forward` at that step's timestep."""
+        x = self.input_emb(sample) + self.pos_emb  # (B, H, d)
+        norms = cond.norms
+        for n, block in enumerate(self.blocks):
+            blk = None if norms is None else norms[3 * n : 3 * n + 3]
+            x = block.step(x, cond.mem_kv[i][n], cond.task, cond, blk)
+        return self.head(adapt(self.ln_f(x), norms, -1))  # (B, H, Da)
+
+    # -- training (and any single call) -----------------------------------------------------------
     def forward(
         self,
         sample: Tensor,

@@ -275,7 +275,7 @@ class MoELayer(nn.Module):
     def _dispatch(self, xf: Tensor, idx: Tensor, gate: Tensor, task: str) -> Tensor:
         if torch.is_grad_enabled():
             return self._dispatch_grouped(xf, idx, gate, task)
-        if xf.device.type == "cpu" and xf.dtype == torch.float32 and kernels.available():
+        if xf.device.type == "cpu" and xf.dtype == torch.float32 and kernels.available("moe"):
             N, K = idx.shape
             COUNTER.tokens += N
             COUNTER.routed_rows += N * K

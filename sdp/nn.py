@@ -7,7 +7,9 @@ and M >= 4 were two classes, and a row's position inside the block mattered for 
 nothing here relies on a BLAS kernel choice. Training (grad enabled) runs plain GEMMs, for speed. At
 inference each request (leading index) is one entry of a batched matmul (`torch.bmm` with the
 weight broadcast, no copy), and in the MoE each routed row is its own entry: an entry then meets the
-same kernel whatever else is in the batch. Attention (SDPA), LayerNorm, softmax and top-k work per row already.
+same kernel whatever else is in the batch. Where the native kernels build (sdp.kernels), inference
+runs linear layers, attention and the MoE through them instead: each row with its own fixed sequence
+of operations, exact by construction. LayerNorm, softmax and top-k work per row already.
 """
 
 from __future__ import annotations
@@ -16,6 +18,8 @@ import math
 
 import torch
 from torch import Tensor, nn
+
+from sdp import kernels
 
 ALIGN = 16  # floats (64 bytes): row strides are padded to this, see rows_matmul
 
@@ -50,7 +54,8 @@ def rows_matmul(x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor
 def addmm_rows(x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:
     """x (B, ..., K) @ weight (K, N) + bias -> (B, ..., N).
 
-    Training (grad enabled): one GEMM over all rows. Inference: `rows_matmul` with one entry per
+    Training (grad enabled): one GEMM over all rows. Inference: the native row kernel
+    (sdp.kernels.linear_rows: every row on its own), or without it `rows_matmul` with one entry per
     leading index (per request), so a request's result does not depend on the batch it is in.
     """
     K, N = weight.shape
@@ -58,6 +63,9 @@ def addmm_rows(x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:
         flat = x.reshape(-1, K)
         y = flat @ weight if bias is None else torch.addmm(bias, flat, weight)
         return y.reshape(*x.shape[:-1], N)
+    if x.device.type == "cpu" and x.dtype == torch.float32 and kernels.available("linear"):
+        y = kernels.linear_rows(x.reshape(-1, K), kernels.packed_linear(weight, bias))
+        return y.view(*x.shape[:-1], N)
     entries = x.reshape(x.shape[0] if x.dim() > 1 else 1, -1, K)
     return rows_matmul(entries, weight, bias).reshape(*x.shape[:-1], N)
 
@@ -102,6 +110,19 @@ class Attention(nn.Module):
         self.q = Linear(d, d)
         self.kv = Linear(d, 2 * d)
         self.out = Linear(d, d)
+
+    def attend(self, x: Tensor, kv: Tensor, bias: Tensor) -> Tensor:
+        """Inference: x (B, T, d) attends to projected keys and values kv (B, S, 2d) (`self.kv` of the
+        memory, which the caller may compute once for many calls), bias (T, S) additive (0 or -inf)."""
+        q = self.q(x)  # (B, T, d)
+        if q.device.type == "cpu" and q.dtype == torch.float32 and kernels.available("attention"):
+            return self.out(kernels.attention(q, kv, bias, self.n_head))
+        B, T, d = x.shape
+        h, S = self.n_head, kv.shape[1]
+        q = q.view(B, T, h, d // h).transpose(1, 2)  # (B, h, T, dh)
+        k, v = kv.view(B, S, 2, h, d // h).permute(2, 0, 3, 1, 4)  # 2 x (B, h, S, dh)
+        y = nn.functional.scaled_dot_product_attention(q, k, v, attn_mask=bias)  # (B, h, T, dh)
+        return self.out(y.transpose(1, 2).reshape(B, T, d))
 
     def forward(self, x: Tensor, mem: Tensor, mask: Tensor | None) -> Tensor:
         B, T, d = x.shape

@@ -160,9 +160,10 @@ class SparseDiffusionPolicy(nn.Module):
         if noise is None:
             noise = torch.randn((B, cfg.horizon, cfg.action_dim), generator=generator)
         x = noise.to(o.device, torch.float32)  # (B, H, Da)
-        for t in self.schedule.ddim_timesteps(cfg.num_inference_steps):
-            tt = torch.full((B,), t, dtype=torch.long, device=o.device)
-            eps = self.denoiser(x, tt, o, task, record=record)
+        steps = self.schedule.ddim_timesteps(cfg.num_inference_steps)
+        cond = self.denoiser.condition(o, task, steps, record)  # the memory, once for all steps
+        for i, t in enumerate(steps):
+            eps = self.denoiser.step(x, i, cond)
             x = self.schedule.ddim_step(eps, t, x, cfg.num_inference_steps)
         actions = self.normalizers[task].unnormalize_action(x)  # (B, H, Da)
         start = cfg.n_obs_steps - 1

@@ -1,15 +1,21 @@
 """Native CPU kernels, compiled on first use and called through ctypes.
 
 `moe_rows` is the MoE layer's inference dispatch (sdp/moe.py) in one call per layer, whatever the
-number of distinct experts the rows go to. Its source, moe_rows.c, is plain C with no torch headers:
+number of distinct experts the rows go to. Their source, rows.c, is plain C with no torch headers:
 it builds in well under a second with the system C compiler (`cc`, or $CC) and needs nothing from
 outside the package index. The shared object is cached under $SDP_KERNEL_CACHE (default
 ~/.cache/sdp/kernels), keyed by the source, the flags, the compiler and this CPU's flags, since it is
 built with -march=native.
 
-Without a compiler, or with SDP_NATIVE_KERNELS=0, `available()` is False and the MoE layer runs its
-torch loop instead. The two give different last bits, so the kernel in use is part of the platform
-signature that goldens are stored with (sdp/machine.py).
+The same library holds the dense layers' inference kernels: `linear_rows` (x @ W + b) and
+`attention` (softmax(q k / sqrt(dh) + mask) v per head). Each computes every row on its own with a
+fixed sequence of operations, so a row's result never depends on the other rows of the batch: the
+exactness that micro-batched serving promises holds by construction, not by a BLAS kernel's choice.
+
+Without a compiler, or with SDP_NATIVE_KERNELS=0, `available()` is False and the layers run their
+torch paths instead (also exact, slower). SDP_NATIVE_KERNELS=moe,linear enables only those kinds;
+benchmarks toggle `ENABLED` to measure each. The paths give different last bits, so the kernels in
+use are part of the platform signature that goldens are stored with (sdp/machine.py).
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ import shutil
 import subprocess
 import sysconfig
 import tempfile
+import weakref
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,10 +37,27 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-SOURCE = Path(__file__).with_name("moe_rows.c")
+SOURCE = Path(__file__).with_name("rows.c")
 FLAGS = ["-O3", "-march=native", "-ffp-contract=fast", "-std=gnu11", "-fPIC", "-shared"]
-VERSION = "v1"  # bump when moe_rows.c changes its arithmetic
-CALLS = {"moe_rows": 0}  # native calls made, for tests that count dispatches
+VERSION = "v1"  # bump when rows.c changes its arithmetic
+CALLS = {
+    "moe_rows": 0,
+    "linear_rows": 0,
+    "attention": 0,
+}  # native calls made, for tests that count dispatches
+KINDS = ("moe", "linear", "attention")
+
+
+def _enabled_from_env() -> set[str]:
+    value = os.environ.get("SDP_NATIVE_KERNELS", "1").strip().lower()
+    if value in ("", "1", "true", "yes", "on"):
+        return set(KINDS)
+    if value in ("0", "false", "no", "off"):
+        return set()
+    return {k for k in KINDS if k in {v.strip() for v in value.split(",")}}
+
+
+ENABLED = _enabled_from_env()  # the kinds of layer that use their native kernel
 
 
 def _compiler() -> str | None:
@@ -56,7 +80,7 @@ def _build(cc: str) -> Path:
         "\0".join([SOURCE.read_text(), " ".join(FLAGS), version, _cpu_flags()]).encode()
     ).hexdigest()[:16]
     cache = Path(os.environ.get("SDP_KERNEL_CACHE") or Path.home() / ".cache" / "sdp" / "kernels")
-    target = cache / f"moe_rows-{key}.so"
+    target = cache / f"rows-{key}.so"
     if target.exists():
         return target
     cache.mkdir(parents=True, exist_ok=True)
@@ -73,7 +97,7 @@ def _build(cc: str) -> Path:
 
 @functools.cache
 def _lib() -> ctypes.CDLL | None:
-    if os.environ.get("SDP_NATIVE_KERNELS", "1") == "0":
+    if not ENABLED:
         return None
     cc = _compiler()
     if cc is None:
@@ -86,19 +110,27 @@ def _lib() -> ctypes.CDLL | None:
     fn.restype = ctypes.c_int
     fn.argtypes = [ctypes.c_void_p] * 8 + [ctypes.c_int64] * 7
     lib.sdp_moe_block.restype = ctypes.c_int
+    lib.sdp_linear_rows.restype = ctypes.c_int
+    lib.sdp_linear_rows.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_int64] * 4
+    lib.sdp_attention.restype = ctypes.c_int
+    lib.sdp_attention.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_int64] * 5
     return lib
 
 
-def available() -> bool:
-    """Whether the native MoE kernel is built and loaded (on first call, this builds it)."""
-    return _lib() is not None
+def available(kind: str = "moe") -> bool:
+    """Whether `kind` of layer ("moe", "linear", "attention") runs its native kernel: the library is
+    built and loaded (the first call builds it) and the kind is enabled."""
+    return kind in ENABLED and _lib() is not None
 
 
 def kernel_name() -> str:
-    """The MoE inference kernel this process uses: 'native-<isa>-v1' or 'torch'."""
-    if not available():
+    """The inference kernels this process uses: 'native-<isa>-v1', with '[kinds]' when only some
+    are enabled, or 'torch'."""
+    kinds = [k for k in KINDS if available(k)]
+    if not kinds:
         return "torch"
-    return f"native-{'avx512' if 'avx512f' in _cpu_flags().split() else 'vec'}-{VERSION}"
+    name = f"native-{'avx512' if 'avx512f' in _cpu_flags().split() else 'vec'}-{VERSION}"
+    return name if len(kinds) == len(KINDS) else f"{name}[{','.join(kinds)}]"
 
 
 @dataclass(frozen=True)
@@ -173,3 +205,70 @@ def moe_rows(x: Tensor, idx: Tensor, gate: Tensor, experts: ExpertTable) -> Tens
         raise RuntimeError("sdp_moe_rows failed: an expert index out of range, or out of memory")
     CALLS["moe_rows"] += 1
     return y
+
+
+@dataclass(frozen=True)
+class PackedLinear:
+    """A (K, N) weight and its bias in the kernel's layout: w (nb, K, block), b (nb * block)."""
+
+    w: Tensor
+    b: Tensor
+    n_out: int
+
+
+# id(weight) -> (a weak reference to it, its version, id(bias), the bias's version, packed)
+_LINEARS: dict[int, tuple[weakref.ref, int, int, int, PackedLinear]] = {}
+
+
+def packed_linear(weight: Tensor, bias: Tensor | None) -> PackedLinear:
+    """`weight` (K, N) and `bias` (N,) packed for `linear_rows`, cached with the weight until it or
+    the bias changes (in-place updates bump a tensor's version)."""
+    key = (weight._version, id(bias), -1 if bias is None else bias._version)
+    hit = _LINEARS.get(id(weight))
+    if hit is not None and hit[0]() is weight and hit[1:4] == key:
+        return hit[4]
+    lib = _lib()
+    assert lib is not None, "native kernels are not available (see sdp.kernels.available)"
+    b = bias if bias is not None else weight.new_zeros(weight.shape[1])
+    with torch.no_grad():
+        wp, bp = _pack(weight.detach()[None], b.detach()[None], int(lib.sdp_moe_block()))
+    packed = PackedLinear(wp[0], bp[0], weight.shape[1])
+    wid = id(weight)
+    ref = weakref.ref(weight, lambda _, wid=wid: _LINEARS.pop(wid, None))  # type: ignore[misc]
+    _LINEARS[wid] = (ref, *key, packed)
+    return packed
+
+
+def linear_rows(x: Tensor, w: PackedLinear) -> Tensor:
+    """x (M, K) -> (M, N) = x @ weight + bias, each row computed on its own: a row's result never
+    depends on the other rows. float32 CPU; one native call."""
+    lib = _lib()
+    assert lib is not None, "native kernels are not available (see sdp.kernels.available)"
+    x = x.float().contiguous()
+    M, K = x.shape
+    y = torch.empty(M, w.n_out, dtype=torch.float32)
+    rc = lib.sdp_linear_rows(
+        x.data_ptr(), w.w.data_ptr(), w.b.data_ptr(), y.data_ptr(), M, K, w.n_out, w.w.shape[0]
+    )
+    if rc != 0:
+        raise RuntimeError("sdp_linear_rows failed: out of memory")
+    CALLS["linear_rows"] += 1
+    return y
+
+
+def attention(q: Tensor, kv: Tensor, mask: Tensor, n_head: int) -> Tensor:
+    """q (B, T, d), kv (B, S, 2d) keys then values, mask (T, S) additive (0 or -inf) -> (B, T, d):
+    softmax(q k^T / sqrt(dh) + mask) v per head, each (batch, query, head) on its own. One call."""
+    lib = _lib()
+    assert lib is not None, "native kernels are not available (see sdp.kernels.available)"
+    q, kv, mask = q.float().contiguous(), kv.float().contiguous(), mask.float().contiguous()
+    B, T, d = q.shape
+    S = kv.shape[1]
+    out = torch.empty(B, T, d, dtype=torch.float32)
+    rc = lib.sdp_attention(
+        q.data_ptr(), kv.data_ptr(), mask.data_ptr(), out.data_ptr(), B, T, S, n_head, d // n_head
+    )
+    if rc != 0:
+        raise RuntimeError("sdp_attention failed: out of memory")
+    CALLS["attention"] += 1
+    return out

@@ -1,6 +1,9 @@
-/* The MoE layer's inference dispatch in one call: every routed row through its own expert's MLP.
+/* Row kernels for inference: each row of a batch computed on its own.
 
-   y[n] = sum_k gate[n, k] * (gelu(x[n] @ w1[e] + b1[e]) @ w2[e] + b2[e]),  e = idx[n, k]
+   sdp_moe_rows: the MoE layer's dispatch in one call, every routed row through its expert's MLP,
+     y[n] = sum_k gate[n, k] * (gelu(x[n] @ w1[e] + b1[e]) @ w2[e] + b2[e]),  e = idx[n, k];
+   sdp_linear_rows: y = x @ w + b;
+   sdp_attention: softmax(q k / sqrt(dh) + mask) v, per (batch, query, head).
 
    Exactness by construction: each routed row has its own accumulators, and every output element
    is summed over the input dimension in ascending order with the same instruction sequence,
@@ -164,5 +167,83 @@ int sdp_moe_rows(const float *x, const int64_t *idx, const float *gate, const fl
             for (int64_t j = 0; j < d; j++) yn[j] += gate[n * K + k] * o[k * d + j];
     }
     free(start), free(fill), free(order), free(outs), free(hid), free(tmp);
+    return 0;
+}
+
+/* y (M, n_out) = x (M, n_in) @ w + bias, each row on its own (the same instruction sequence
+   whatever M is): the dense layers' inference path. w packed as one expert's matrix, wp (nb, n_in,
+   JB), bias (nb * JB), zero padded. Returns 0, or -1 on no memory. */
+int sdp_linear_rows(const float *x, const float *wp, const float *bias, float *y, int64_t M, int64_t n_in,
+                    int64_t n_out, int64_t nb) {
+    int64_t np = nb * JB;
+    float *tmp = np == n_out ? NULL : malloc((size_t)TR * np * sizeof *tmp);
+    if (np != n_out && !tmp) return -1;
+    for (int64_t t = 0; t < M; t += TR) {
+        int tr = M - t < TR ? (int)(M - t) : TR;
+        const float *in[TR];
+        float *out[TR];
+        for (int s = 0; s < tr; s++) {
+            in[s] = x + (t + s) * n_in;
+            out[s] = tmp ? tmp + s * np : y + (t + s) * n_out;
+        }
+        tile_linear(tr, in, wp, bias, n_in, nb, out);
+        if (tmp)
+            for (int s = 0; s < tr; s++) memcpy(y + (t + s) * n_out, out[s], (size_t)n_out * sizeof *y);
+    }
+    free(tmp);
+    return 0;
+}
+
+/* sum of a[0:n] * b[0:n] in a fixed order: vector lanes first, then the lanes in index order,
+   then the scalar tail. */
+static inline float dot(const float *a, const float *b, int64_t n) {
+    vf acc = (vf){0};
+    int64_t i = 0;
+    for (; i + LANES <= n; i += LANES) acc += vload(a + i) * vload(b + i);
+    float s = 0.0f;
+    for (int l = 0; l < LANES; l++) s += acc[l];
+    for (; i < n; i++) s += a[i] * b[i];
+    return s;
+}
+
+/* Multi-head attention on projected rows, each (batch, query, head) on its own:
+   q (B, T, H*dh), kv (B, S, 2*H*dh) with keys then values, mask (T, S) added to the scores (0 or
+   -inf; every query row must allow one key) -> out (B, T, H*dh). softmax(q k / sqrt(dh) + mask) v.
+   Returns 0, or -1 on no memory. */
+int sdp_attention(const float *q, const float *kv, const float *mask, float *out, int64_t B, int64_t T,
+                  int64_t S, int64_t H, int64_t dh) {
+    int64_t d = H * dh;
+    float scale = 1.0f / sqrtf((float)dh);
+    float *p = malloc((size_t)(S ? S : 1) * sizeof *p);
+    if (!p) return -1;
+    for (int64_t b = 0; b < B; b++)
+        for (int64_t t = 0; t < T; t++)
+            for (int64_t hh = 0; hh < H; hh++) {
+                const float *qv = q + (b * T + t) * d + hh * dh;
+                const float *keys = kv + b * S * 2 * d + hh * dh;
+                float m = -INFINITY;
+                for (int64_t j = 0; j < S; j++) {
+                    p[j] = dot(qv, keys + j * 2 * d, dh) * scale + mask[t * S + j];
+                    m = p[j] > m ? p[j] : m;
+                }
+                float sum = 0.0f;
+                for (int64_t j = 0; j < S; j++) {
+                    p[j] = expf(p[j] - m);
+                    sum += p[j];
+                }
+                float *o = out + (b * T + t) * d + hh * dh;
+                int64_t i = 0;
+                for (; i + LANES <= dh; i += LANES) {
+                    vf acc = (vf){0};
+                    for (int64_t j = 0; j < S; j++) acc += (p[j] / sum) * vload(keys + j * 2 * d + d + i);
+                    vstore(o + i, acc);
+                }
+                for (; i < dh; i++) {
+                    float acc = 0.0f;
+                    for (int64_t j = 0; j < S; j++) acc += (p[j] / sum) * keys[j * 2 * d + d + i];
+                    o[i] = acc;
+                }
+            }
+    free(p);
     return 0;
 }

@@ -1,10 +1,11 @@
-"""The native MoE inference kernel (sdp.kernels): one call per layer whatever the number of distinct
-experts, the same numbers as the experts' definition, and exact per row."""
+"""The native inference kernels (sdp.kernels): the MoE dispatch in one call per layer whatever the
+number of distinct experts, linear rows and attention; each equal to its definition and exact per row."""
 
 from __future__ import annotations
 
 import pytest
 import torch
+import torch.nn.functional as F
 from torch.profiler import ProfilerActivity, profile
 
 from sdp import kernels
@@ -80,7 +81,7 @@ def test_native_rows_do_not_depend_on_the_batch_and_match_the_torch_loop(
     with torch.inference_mode():
         together = layer(x, "t")
         alone = torch.cat([layer(x[i : i + 1], "t") for i in range(33)])
-        monkeypatch.setattr(kernels, "available", lambda: False)
+        monkeypatch.setattr(kernels, "ENABLED", set())
         loop = layer(x, "t")
     assert torch.equal(together, alone)
     torch.testing.assert_close(together, loop, atol=1e-5, rtol=1e-5)
@@ -94,3 +95,38 @@ def test_packed_experts_follow_weight_changes() -> None:
         layer.banks[0].b2.add_(1.0)  # every expert's output bias: every token's output moves by 1
         after = layer(x, "t")
     torch.testing.assert_close(after, before + 1.0, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize(
+    ("K", "N", "bias"), [(128, 384, True), (7, 128, True), (128, 7, False), (40, 72, True)]
+)
+def test_native_linear_rows_equal_the_matmul_and_do_not_depend_on_the_batch(
+    K: int, N: int, bias: bool
+) -> None:
+    torch.manual_seed(1)
+    w, b = torch.randn(K, N), torch.randn(N) if bias else None
+    x = torch.randn(37, K)
+    y = kernels.linear_rows(x, kernels.packed_linear(w, b))
+    ref = x.double() @ w.double() + (b.double() if b is not None else 0)
+    torch.testing.assert_close(y.double(), ref, atol=1e-4, rtol=1e-5)
+    alone = torch.cat([kernels.linear_rows(x[i : i + 1], kernels.packed_linear(w, b)) for i in range(37)])
+    assert torch.equal(alone, y)
+    with torch.no_grad():
+        w.mul_(2)  # the packed copy follows the weight's version
+    torch.testing.assert_close(kernels.linear_rows(x, kernels.packed_linear(w, b)).double(), x.double() @ w.double() + (b.double() if b is not None else 0), atol=2e-4, rtol=1e-5)  # fmt: skip
+
+
+@pytest.mark.parametrize("S", [3, 10])
+def test_native_attention_equals_sdpa_and_does_not_depend_on_the_batch(S: int) -> None:
+    torch.manual_seed(2)
+    B, T, H, dh = 9, 10, 4, 32
+    q, kv = torch.randn(B, T, H * dh), torch.randn(B, S, 2 * H * dh)
+    allowed = torch.rand(T, S) > 0.4
+    allowed[:, 0] = True
+    bias = torch.zeros(T, S).masked_fill(~allowed, float("-inf"))
+    y = kernels.attention(q, kv, bias, H)
+    k, v = kv.view(B, S, 2, H, dh).permute(2, 0, 3, 1, 4)
+    ref = F.scaled_dot_product_attention(q.view(B, T, H, dh).transpose(1, 2), k, v, attn_mask=allowed)
+    torch.testing.assert_close(y, ref.transpose(1, 2).reshape(B, T, H * dh), atol=1e-5, rtol=1e-5)
+    alone = torch.cat([kernels.attention(q[i : i + 1], kv[i : i + 1], bias, H) for i in range(B)])
+    assert torch.equal(alone, y)

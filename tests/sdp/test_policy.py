@@ -109,3 +109,21 @@ def test_batched_equals_alone_on_the_default_model_at_any_batch_size() -> None:
         assert torch.equal(together[0], alone[0][0]), B
         if B == 33:
             assert torch.equal(together[32], alone[1][0])
+
+
+def test_predict_action_is_the_denoiser_at_each_ddim_step(policy: SparseDiffusionPolicy) -> None:
+    """predict_action computes the memory once per chunk (sdp.denoiser.Condition); it is the same
+    function as calling the denoiser's training-time forward at every step."""
+    o = obs(policy, 3)
+    noise = torch.randn(
+        3, policy.cfg.horizon, policy.cfg.action_dim, generator=torch.Generator().manual_seed(7)
+    )
+    fast = policy.predict_action(o, "a", noise=noise)
+    cfg, x = policy.cfg, noise.clone()
+    ot = policy.obs_tensor(o, "a")
+    with torch.enable_grad():  # the training path: plain GEMMs, SDPA, grouped experts
+        for t in policy.schedule.ddim_timesteps(cfg.num_inference_steps):
+            eps = policy.denoiser(x, torch.full((3,), t), ot, "a").detach()
+            x = policy.schedule.ddim_step(eps, t, x, cfg.num_inference_steps)
+    ref = policy.normalizers["a"].unnormalize_action(x)[:, cfg.n_obs_steps - 1 :][:, : cfg.n_action_steps]
+    torch.testing.assert_close(fast, ref, atol=1e-4, rtol=1e-4)
