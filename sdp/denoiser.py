@@ -80,7 +80,7 @@ class DecoderBlock(nn.Module):
     def step(self, x: Tensor, mem_kv: Tensor, task: str, cond: Condition, norms: Tensor | None) -> Tensor:
         """Inference: `forward` with the cross-attention keys and values given, mem_kv (B, 1+To, 2d)."""
         h = adapt(self.ln1(x), norms, 0)
-        x = x + self.self_attn.attend(h, self.self_attn.kv(h), cond.self_bias)
+        x = x + self.self_attn.attend(h, None, cond.self_bias)
         x = x + self.cross_attn.attend(adapt(self.ln2(x), norms, 1), mem_kv, cond.mem_bias)
         return x + self.moe(adapt(self.ln3(x), norms, 2), task, None, cond.record)
 

@@ -11,9 +11,9 @@
   gives eq. 2 exactly.
 - Dispatch is sparse: each token is copied to K expert rows, rows are grouped by expert, and each
   bank computes only the rows routed to it. Work per token is K expert evaluations, whatever the pool.
-- Inference (grad disabled) runs the whole layer's dispatch as one native call (sdp.kernels.moe_rows)
-  whatever the number of distinct experts, exact by construction: a row's result depends on that
-  row and its expert only. The experts are packed once per bank for it, and cached until a weight
+- Inference (grad disabled) runs the whole layer (router, top-K, gates, experts) as one native call
+  (sdp.kernels.moe_layer) whatever the number of distinct experts, exact by construction: a row's
+  result depends on that row and its expert only. The experts are packed once per bank for it, and cached until a weight
   changes. Without a C compiler it falls back to a torch loop per distinct expert (also exact).
 """
 
@@ -226,6 +226,21 @@ class MoELayer(nn.Module):
         B, T, d = x.shape
         router = self.routers[task]
         xf = x.reshape(B * T, d)  # (N, d)
+        if not torch.is_grad_enabled() and self._native(xf):  # the whole layer in one native call
+            y, probs, idx = kernels.moe_layer(
+                xf,
+                kernels.packed_linear(router.weight, None),
+                self._table(task),
+                self.top_k,
+                self.renormalize,
+            )
+            self._count(idx)
+            if aux is not None:
+                aux.append(probs.mean(0))
+            if record is not None:
+                record.probs.append(probs)
+                record.choices.append(idx)
+            return y.view(B, T, d)
         probs = addmm_rows(x, router.weight).reshape(B * T, -1).float().softmax(-1)  # (N, C)
         gate, idx = probs.topk(self.top_k, dim=-1)  # (N, K)
         if self.renormalize:
@@ -275,13 +290,21 @@ class MoELayer(nn.Module):
     def _dispatch(self, xf: Tensor, idx: Tensor, gate: Tensor, task: str) -> Tensor:
         if torch.is_grad_enabled():
             return self._dispatch_grouped(xf, idx, gate, task)
-        if xf.device.type == "cpu" and xf.dtype == torch.float32 and kernels.available("moe"):
-            N, K = idx.shape
-            COUNTER.tokens += N
-            COUNTER.routed_rows += N * K
-            COUNTER.computed_rows += N * K
+        if self._native(xf):
+            self._count(idx)
             return kernels.moe_rows(xf, idx, gate, self._table(task))
         return self._dispatch_rows(xf, idx, gate, task)
+
+    @staticmethod
+    def _native(xf: Tensor) -> bool:
+        return xf.device.type == "cpu" and xf.dtype == torch.float32 and kernels.available("moe")
+
+    @staticmethod
+    def _count(idx: Tensor) -> None:
+        N, K = idx.shape
+        COUNTER.tokens += N
+        COUNTER.routed_rows += N * K
+        COUNTER.computed_rows += N * K
 
     def _dispatch_rows(self, xf: Tensor, idx: Tensor, gate: Tensor, task: str) -> Tensor:
         """Inference without the native kernel (no C compiler, another device or dtype): rows

@@ -111,15 +111,17 @@ class Attention(nn.Module):
         self.kv = Linear(d, 2 * d)
         self.out = Linear(d, d)
 
-    def attend(self, x: Tensor, kv: Tensor, bias: Tensor) -> Tensor:
+    def attend(self, x: Tensor, kv: Tensor | None, bias: Tensor) -> Tensor:
         """Inference: x (B, T, d) attends to projected keys and values kv (B, S, 2d) (`self.kv` of the
-        memory, which the caller may compute once for many calls), bias (T, S) additive (0 or -inf)."""
-        q = self.q(x)  # (B, T, d)
-        if q.device.type == "cpu" and q.dtype == torch.float32 and kernels.available("attention"):
-            return self.out(kernels.attention(q, kv, bias, self.n_head))
+        memory, which the caller may compute once for many calls), or to itself when kv is None.
+        bias (T, S) additive (0 or -inf). Natively, the whole sublayer is one call."""
+        if x.device.type == "cpu" and x.dtype == torch.float32 and kernels.available("attention"):
+            packed = [kernels.packed_linear(m.weight, m.bias) for m in (self.q, self.kv, self.out)]
+            return kernels.attention_block(x, kv, bias, *packed, self.n_head)
+        kv = self.kv(x) if kv is None else kv
         B, T, d = x.shape
         h, S = self.n_head, kv.shape[1]
-        q = q.view(B, T, h, d // h).transpose(1, 2)  # (B, h, T, dh)
+        q = self.q(x).view(B, T, h, d // h).transpose(1, 2)  # (B, h, T, dh)
         k, v = kv.view(B, S, 2, h, d // h).permute(2, 0, 3, 1, 4)  # 2 x (B, h, S, dh)
         y = nn.functional.scaled_dot_product_attention(q, k, v, attn_mask=bias)  # (B, h, T, dh)
         return self.out(y.transpose(1, 2).reshape(B, T, d))

@@ -40,11 +40,8 @@ from torch import Tensor
 SOURCE = Path(__file__).with_name("rows.c")
 FLAGS = ["-O3", "-march=native", "-ffp-contract=fast", "-std=gnu11", "-fPIC", "-shared"]
 VERSION = "v1"  # bump when rows.c changes its arithmetic
-CALLS = {
-    "moe_rows": 0,
-    "linear_rows": 0,
-    "attention": 0,
-}  # native calls made, for tests that count dispatches
+# native calls made, by kernel, for tests that count dispatches
+CALLS = {"moe_rows": 0, "moe_layer": 0, "linear_rows": 0, "attention": 0, "attention_block": 0}
 KINDS = ("moe", "linear", "attention")
 
 
@@ -114,6 +111,13 @@ def _lib() -> ctypes.CDLL | None:
     lib.sdp_linear_rows.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_int64] * 4
     lib.sdp_attention.restype = ctypes.c_int
     lib.sdp_attention.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_int64] * 5
+    lib.sdp_attention_block.restype = ctypes.c_int
+    lib.sdp_attention_block.argtypes = [ctypes.c_void_p] * 10 + [ctypes.c_int64] * 8
+    lib.sdp_moe_layer.restype = ctypes.c_int
+    lib.sdp_moe_layer.argtypes = (
+        [ctypes.c_void_p] * 3 + [ctypes.c_int64] + [ctypes.c_void_p] * 7 + [ctypes.c_int64] * 3 + [ctypes.c_int]
+        + [ctypes.c_int64] * 4
+    )  # fmt: skip
     return lib
 
 
@@ -272,3 +276,59 @@ def attention(q: Tensor, kv: Tensor, mask: Tensor, n_head: int) -> Tensor:
         raise RuntimeError("sdp_attention failed: out of memory")
     CALLS["attention"] += 1
     return out
+
+
+def attention_block(
+    h: Tensor,
+    kv: Tensor | None,
+    mask: Tensor,
+    q: PackedLinear,
+    kv_proj: PackedLinear,
+    out: PackedLinear,
+    n_head: int,
+) -> Tensor:
+    """h (B, T, d) normalised -> out(attention(q(h), kv, mask)) (B, T, d) in one call. kv (B, S, 2d)
+    projected keys and values, or None for self attention (kv_proj(h)). mask (T, S) additive."""
+    lib = _lib()
+    assert lib is not None, "native kernels are not available (see sdp.kernels.available)"
+    h, mask = h.float().contiguous(), mask.float().contiguous()
+    B, T, d = h.shape
+    S = T if kv is None else kv.shape[1]
+    if kv is not None:
+        kv = kv.float().contiguous()
+    y = torch.empty(B, T, d, dtype=torch.float32)
+    ptrs = [h.data_ptr(), kv.data_ptr() if kv is not None else None, mask.data_ptr()]
+    ptrs += [t.data_ptr() for p in (q, kv_proj, out) for t in (p.w, p.b)]
+    nbs = (q.w.shape[0], kv_proj.w.shape[0], out.w.shape[0])
+    rc = lib.sdp_attention_block(*ptrs, y.data_ptr(), B, T, S, n_head, d // n_head, *nbs)
+    if rc != 0:
+        raise RuntimeError("sdp_attention_block failed: out of memory")
+    CALLS["attention_block"] += 1
+    return y
+
+
+def moe_layer(
+    x: Tensor, router: PackedLinear, experts: ExpertTable, top_k: int, renormalize: bool
+) -> tuple[Tensor, Tensor, Tensor]:
+    """x (N, d) -> (y (N, d), probs (N, C), idx (N, top_k)): the router's softmax over the C
+    candidates, its top-k (the lower index first on ties), the gates (renormalised to sum to 1 when
+    asked) and the experts, in one call."""
+    lib = _lib()
+    assert lib is not None, "native kernels are not available (see sdp.kernels.available)"
+    x = x.float().contiguous()
+    N, d = x.shape
+    C = experts.addresses.shape[1]
+    y = torch.empty(N, d, dtype=torch.float32)
+    probs = torch.empty(N, C, dtype=torch.float32)
+    idx = torch.empty(N, top_k, dtype=torch.int64)
+    a = experts.addresses.data_ptr()
+    nb1, nb2 = experts.banks[0].w1.shape[1], experts.banks[0].w2.shape[1]
+    rc = lib.sdp_moe_layer(
+        x.data_ptr(), router.w.data_ptr(), router.b.data_ptr(), router.w.shape[0], a, a + 8 * C, a + 16 * C,
+        a + 24 * C, y.data_ptr(), probs.data_ptr(), idx.data_ptr(), N, C, top_k, int(renormalize), d, experts.h,
+        nb1, nb2,
+    )  # fmt: skip
+    if rc != 0:
+        raise RuntimeError("sdp_moe_layer failed: out of memory")
+    CALLS["moe_layer"] += 1
+    return y, probs, idx

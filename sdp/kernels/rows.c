@@ -247,3 +247,71 @@ int sdp_attention(const float *q, const float *kv, const float *mask, float *out
     free(p);
     return 0;
 }
+
+/* An attention sublayer from its normalised input h (B, T, d) to its output projection (B, T, d):
+   q = h wq + bq; keys/values kv = mem_kv (B, S, 2d), or h wkv + bkv when mem_kv is NULL (self
+   attention, S = T); out = attention(q, kv, mask) wo + bo. Weights packed as for sdp_linear_rows.
+   One call for what is four row-wise steps; each row still on its own. Returns 0, or -1. */
+int sdp_attention_block(const float *h, const float *mem_kv, const float *mask, const float *wq, const float *bq,
+                        const float *wkv, const float *bkv, const float *wo, const float *bo, float *out, int64_t B,
+                        int64_t T, int64_t S, int64_t H, int64_t dh, int64_t nbq, int64_t nbkv, int64_t nbo) {
+    int64_t d = H * dh, M = B * T;
+    float *q = malloc((size_t)M * d * sizeof *q);
+    float *att = malloc((size_t)M * d * sizeof *att);
+    float *kv = mem_kv ? NULL : malloc((size_t)M * 2 * d * sizeof *kv);
+    int rc = -1;
+    if (!q || !att || (!mem_kv && !kv)) goto done;
+    if (sdp_linear_rows(h, wq, bq, q, M, d, d, nbq)) goto done;
+    if (!mem_kv) {
+        if (sdp_linear_rows(h, wkv, bkv, kv, M, d, 2 * d, nbkv)) goto done;
+        S = T;
+    }
+    if (sdp_attention(q, mem_kv ? mem_kv : kv, mask, att, B, T, S, H, dh)) goto done;
+    rc = sdp_linear_rows(att, wo, bo, out, M, d, d, nbo);
+done:
+    free(q), free(att), free(kv);
+    return rc;
+}
+
+/* The MoE layer from its normalised input x (N, d): router logits x wr (wr packed, no bias), softmax
+   over the C candidates -> probs (N, C), the top_k largest (the lower index first on ties) -> idx
+   (N, top_k), gates = their probabilities (renormalised to sum to 1 when renorm), then
+   sdp_moe_rows -> y (N, d). Returns 0, or -1. */
+int sdp_moe_layer(const float *x, const float *wr, const float *br, int64_t nbr, const float *const *w1,
+                  const float *const *b1, const float *const *w2, const float *const *b2, float *y, float *probs,
+                  int64_t *idx, int64_t N, int64_t C, int64_t K, int renorm, int64_t d, int64_t h, int64_t nb1,
+                  int64_t nb2) {
+    float *gate = malloc((size_t)(N * K > 0 ? N * K : 1) * sizeof *gate);
+    if (!gate) return -1;
+    if (sdp_linear_rows(x, wr, br, probs, N, d, C, nbr)) {
+        free(gate);
+        return -1;
+    }
+    for (int64_t n = 0; n < N; n++) {
+        float *p = probs + n * C;
+        float m = p[0], sum = 0.0f;
+        for (int64_t c = 1; c < C; c++) m = p[c] > m ? p[c] : m;
+        for (int64_t c = 0; c < C; c++) {
+            p[c] = expf(p[c] - m);
+            sum += p[c];
+        }
+        for (int64_t c = 0; c < C; c++) p[c] /= sum;
+        float gsum = 0.0f;
+        for (int64_t k = 0; k < K; k++) {
+            int64_t best = -1;
+            for (int64_t c = 0; c < C; c++) {
+                int taken = 0;
+                for (int64_t j = 0; j < k; j++) taken |= idx[n * K + j] == c;
+                if (!taken && (best < 0 || p[c] > p[best])) best = c;
+            }
+            idx[n * K + k] = best;
+            gate[n * K + k] = p[best];
+            gsum += p[best];
+        }
+        if (renorm)
+            for (int64_t k = 0; k < K; k++) gate[n * K + k] /= gsum;
+    }
+    int rc = sdp_moe_rows(x, idx, gate, w1, b1, w2, b2, y, N, K, C, d, h, nb1, nb2);
+    free(gate);
+    return rc;
+}

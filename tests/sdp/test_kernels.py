@@ -3,13 +3,15 @@ number of distinct experts, linear rows and attention; each equal to its definit
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import pytest
 import torch
 import torch.nn.functional as F
 from torch.profiler import ProfilerActivity, profile
 
 from sdp import kernels
-from sdp.moe import MoELayer
+from sdp.moe import MoELayer, RoutingRecord
 from tests.needs import missing_service
 from tests.sdp.test_moe import dense_reference
 
@@ -36,33 +38,44 @@ def spread_layer(pool: int, banks: int = 1, d: int = 128, h: int = 256) -> MoELa
     return layer
 
 
-def dispatch_ops(layer: MoELayer, x: torch.Tensor) -> tuple[int, int, int]:
-    """(aten ops, native kernel calls, distinct experts) of one inference dispatch of the layer."""
-    xf = x.reshape(-1, x.shape[-1])
+def profiled(fn: Callable[[], object]) -> tuple[int, dict[str, int]]:
+    """(aten ops, native kernel calls by kernel) of one call of fn, at inference."""
     with torch.inference_mode():
-        gate, idx = (xf @ layer.routers["t"].weight).softmax(-1).topk(layer.top_k, dim=-1)
-        layer._dispatch(xf, idx, gate, "t")  # warm: packs the experts once
+        fn()  # warm: packs the weights once
         for _ in range(2):  # the second profile: the first one counts the profiler's own start
-            calls = kernels.CALLS["moe_rows"]
+            before = dict(kernels.CALLS)
             with profile(activities=[ProfilerActivity.CPU]) as prof:
-                layer._dispatch(xf, idx, gate, "t")
+                fn()
     aten = sum(e.count for e in prof.key_averages() if e.key.startswith("aten::"))
-    return aten, kernels.CALLS["moe_rows"] - calls, len(idx.unique())
+    return aten, {k: n - before[k] for k, n in kernels.CALLS.items() if n != before[k]}
 
 
-def test_inference_dispatch_makes_the_same_calls_whatever_the_distinct_experts() -> None:
+def test_inference_layer_makes_the_same_calls_whatever_the_distinct_experts() -> None:
     x = torch.randn(4, 10, 128)  # 40 tokens, 80 routed rows
-    (a8, n8, e8), (a64, n64, e64), (a64b, n64b, e64b) = (
-        dispatch_ops(spread_layer(pool, banks), x) for pool, banks in ((8, 1), (64, 1), (64, 4))
-    )
-    assert e8 == 8 and e64 > 30 and e64b > 30  # the pools really route to that many experts
-    assert n8 == n64 == n64b == 1  # one native dispatch per layer
-    assert a8 == a64 == a64b  # and the same torch ops around it, whatever the pool or its banks
-    layer = spread_layer(64, 4)
-    with torch.inference_mode():  # the layer's forward goes through it: one call per forward
-        calls = kernels.CALLS["moe_rows"]
-        layer(x, "t")
-    assert kernels.CALLS["moe_rows"] - calls == 1
+    seen = {}
+    for pool, banks in ((8, 1), (64, 1), (64, 4)):
+        layer = spread_layer(pool, banks)
+        rec = RoutingRecord()
+        with torch.inference_mode():
+            layer(x, "t", record=rec)
+        distinct = len(rec.choices[0].unique())
+        assert distinct == 8 if pool == 8 else distinct > 30  # the pools really route to that many experts
+        seen[(pool, banks)] = profiled(lambda layer=layer: layer(x, "t"))
+    # one native call per layer (router, top-k, gates and experts), and the same few torch ops
+    # around it, whatever the pool or its banks
+    first = seen[(8, 1)]
+    assert first[1] == {"moe_layer": 1} and all(v == first for v in seen.values()), seen
+
+
+def test_inference_dispatch_alone_is_one_call_whatever_the_distinct_experts() -> None:
+    x = torch.randn(40, 128)
+    seen = []
+    for pool, banks in ((8, 1), (64, 1), (64, 4)):
+        layer = spread_layer(pool, banks)
+        with torch.inference_mode():
+            gate, idx = (x @ layer.routers["t"].weight).softmax(-1).topk(layer.top_k, dim=-1)
+        seen.append(profiled(lambda layer=layer, idx=idx, gate=gate: layer._dispatch(x, idx, gate, "t")))
+    assert seen[0] == seen[1] == seen[2] and seen[0][1] == {"moe_rows": 1}, seen
 
 
 def test_native_dispatch_equals_every_expert_evaluated() -> None:
