@@ -22,8 +22,6 @@ import argparse
 import functools
 import json
 import os
-import platform
-import re
 import statistics
 import time
 from pathlib import Path
@@ -34,6 +32,7 @@ import torch.nn.functional as F
 from sdp import kernels
 from sdp.baselines import TCDPolicy
 from sdp.config import ModelConfig, TaskSpec
+from sdp.machine import cpu_model
 from sdp.moe import MoELayer, RoutingRecord
 from sdp.normalizer import Normalizer
 from sdp.policy import SparseDiffusionPolicy
@@ -117,14 +116,6 @@ def scheduler_step_us(n: int = 2000) -> dict[str, float]:
         ref.step(eps, 50, x)
     out["diffusers_us"] = (time.perf_counter() - t0) / n * 1e6
     return out
-
-
-def cpu_model() -> str:
-    try:
-        m = re.search(r"^model name\s*:\s*(.+)$", Path("/proc/cpuinfo").read_text(), re.MULTILINE)
-    except OSError:
-        m = None
-    return m.group(1).strip() if m else (platform.processor() or platform.machine())
 
 
 def read_bandwidth(mib: int = 64, seconds: float = 0.3) -> float:

@@ -9,6 +9,9 @@ interleaved round by round and each ratio uses the median over rounds):
 - throughput: requests/s with `--clients` concurrent clients / requests/s one at a time (goal >= 2.5)
 - isolation: /act p50 of the first task with `--tasks` tasks registered (and all of them cached) /
   with only that task registered (goal <= 1.05)
+- pool (P1 of issue 17): /act p50 of the newest task of the `--tasks`-task registry, whose routers
+  see the whole pool (8 + 4 (N-1) experts per layer), / that of its first task, whose routers see 8
+  (goal <= 1.05)
 
 Two servers run side by side on 127.0.0.1: one on a registry holding only task t0, one on a registry
 where t1..t{N-1} were added as continual stages (the expert pool grows by 4 per layer each time).
@@ -38,10 +41,12 @@ sys.path.insert(0, str(ROOT))
 import httpx  # noqa: E402
 import torch  # noqa: E402
 
+from sdp import kernels  # noqa: E402
 from sdp.artifacts import export_stage  # noqa: E402
 from sdp.config import ModelConfig, TaskSpec, TrainConfig  # noqa: E402
 from sdp.data.dataset import WindowDataset  # noqa: E402
 from sdp.data.synthetic import OBS_DIMS, synthetic_demos  # noqa: E402
+from sdp.machine import cpu_model  # noqa: E402
 from sdp.normalizer import Normalizer  # noqa: E402
 from sdp.stages import Stage, add_task  # noqa: E402
 from sdp.train import train  # noqa: E402
@@ -103,19 +108,21 @@ def obs_body(i: int) -> dict[str, Any]:
     return {"obs": {k: torch.rand(2, d, generator=g).tolist() for k, d in OBS_DIMS.items()}, "seed": i}
 
 
-def latencies(client: httpx.Client, policy: Any, bases: dict[str, str], n: int) -> dict[str, float]:
-    """p50 of in-process predict and of /act on each server, the samples interleaved one by one so
-    that load from other tenants of the machine hits every condition alike."""
-    times: dict[str, list[float]] = {"inproc": [], **{k: [] for k in bases}}
+def latencies(
+    client: httpx.Client, policy: Any, targets: dict[str, tuple[str, str]], n: int
+) -> dict[str, float]:
+    """p50 of in-process predict and of /act on each (server, task), the samples interleaved one by
+    one so that load from other tenants of the machine hits every condition alike."""
+    times: dict[str, list[float]] = {"inproc": [], **{k: [] for k in targets}}
     for i in range(n):
         body = obs_body(i)
         obs = {k: torch.tensor(v)[None] for k, v in body["obs"].items()}
         t0 = time.perf_counter()
         policy.predict_action(obs, "t0", generator=torch.Generator().manual_seed(i))
         times["inproc"].append(time.perf_counter() - t0)
-        for name, base in bases.items():
+        for name, (base, task) in targets.items():
             t0 = time.perf_counter()
-            r = client.post(f"{base}/policy/t0/act", json=body)
+            r = client.post(f"{base}/policy/{task}/act", json=body)
             times[name].append(time.perf_counter() - t0)
             r.raise_for_status()
     return {k: statistics.median(v) for k, v in times.items()}
@@ -191,15 +198,18 @@ def main() -> None:
                 c.post(f"{base1}/policy/t0/act", json=obs_body(0)).raise_for_status()
                 c.post(f"{base_n}/policy/t0/act", json=obs_body(0)).raise_for_status()
             policy, _ = reg1.task_policy("t0")
-            latencies(c, policy, {"one": base1, "many": base_n}, 5)
+            newest = f"t{args.tasks - 1}"
+            targets = {"one": (base1, "t0"), "many": (base_n, "t0"), "newest": (base_n, newest)}
+            latencies(c, policy, targets, 5)
             for r in range(args.repeats):
-                lat = latencies(c, policy, {"one": base1, "many": base_n}, args.requests)
+                lat = latencies(c, policy, targets, args.requests)
                 serial = throughput(base1, "t0", args.throughput_requests, 1)
                 concurrent = throughput(base1, "t0", args.throughput_requests, args.clients)
                 row = {
                     "inproc_p50_s": lat["inproc"],
                     "http_p50_s": lat["one"],
                     "http_p50_many_tasks_s": lat["many"],
+                    "http_p50_newest_task_s": lat["newest"],
                     "serial_rps": serial,
                     "concurrent_rps": concurrent,
                 }
@@ -218,11 +228,13 @@ def main() -> None:
         "http_over_inproc_p50": med["http_p50_s"] / med["inproc_p50_s"],
         "concurrent_over_serial_throughput": med["concurrent_rps"] / med["serial_rps"],
         "many_tasks_over_one_task_p50": med["http_p50_many_tasks_s"] / med["http_p50_s"],
+        "newest_over_first_task_p50": med["http_p50_newest_task_s"] / med["http_p50_many_tasks_s"],
     }
     goals = {
         "http_over_inproc_p50": ("<=", 1.3),
         "concurrent_over_serial_throughput": (">=", 2.5),
         "many_tasks_over_one_task_p50": ("<=", 1.05),
+        "newest_over_first_task_p50": ("<=", 1.05),
     }
     batch_counts = [line for line in metrics.splitlines() if line.startswith("sdp_batch_size_bucket")]
     rows = [
@@ -241,6 +253,11 @@ def main() -> None:
             "many_tasks_over_one_task_p50",
             f"{med['http_p50_many_tasks_s'] * 1e3:.2f} ms / {med['http_p50_s'] * 1e3:.2f} ms",
         ),
+        (
+            f"/act p50, newest task ({pool} experts per layer) / first task (8), {args.tasks} tasks",
+            "newest_over_first_task_p50",
+            f"{med['http_p50_newest_task_s'] * 1e3:.2f} ms / {med['http_p50_many_tasks_s'] * 1e3:.2f} ms",
+        ),
     ]
     print("\n| measure | ratio | goal | values (median of rounds) |\n|---|---|---|---|")
     for label, key, values in rows:
@@ -254,7 +271,14 @@ def main() -> None:
         "rounds": rounds,
         "config": {**vars(args), "model": "ModelConfig() defaults", "experts_per_layer": pool},
         "batch_size_buckets": batch_counts,
-        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch": torch.__version__},
+        "machine": {
+            "platform": platform.platform(),
+            "cpu": cpu_model(),
+            "cpus": os.cpu_count(),
+            "torch": torch.__version__,
+            "kernels": kernels.kernel_name(),
+            "load_avg_1m": os.getloadavg()[0],
+        },
     }
     OUT.parent.mkdir(parents=True, exist_ok=True)
     OUT.write_text(json.dumps(result, indent=2))

@@ -29,6 +29,16 @@ def _cpu_vendor() -> str:
     return m.group(1).strip() if m else (platform.processor() or "unknown")
 
 
+def cpu_model() -> str:
+    """The CPU's model name (e.g. "Intel(R) Xeon(R) Processor"), for benchmark records."""
+    try:
+        text = Path("/proc/cpuinfo").read_text(errors="replace")
+    except OSError:
+        return platform.processor() or platform.machine()
+    m = re.search(r"^model name\s*:\s*(.+)$", text, re.MULTILINE)
+    return m.group(1).strip() if m else (platform.processor() or platform.machine())
+
+
 def _blas() -> str:
     """The BLAS torch was built with, and its version, from torch's build configuration."""
     config = torch.__config__.show()

@@ -1,16 +1,17 @@
-"""Native CPU kernels, compiled on first use and called through ctypes.
+"""Native CPU kernels for inference, compiled on first use and called through ctypes.
 
-`moe_rows` is the MoE layer's inference dispatch (sdp/moe.py) in one call per layer, whatever the
-number of distinct experts the rows go to. Their source, rows.c, is plain C with no torch headers:
-it builds in well under a second with the system C compiler (`cc`, or $CC) and needs nothing from
-outside the package index. The shared object is cached under $SDP_KERNEL_CACHE (default
-~/.cache/sdp/kernels), keyed by the source, the flags, the compiler and this CPU's flags, since it is
-built with -march=native.
+- `moe_layer`: an MoE layer (router, softmax, top-K, gates, experts) in one call, whatever the
+  number of distinct experts its rows go to; `moe_rows` is its expert part (sdp/moe.py).
+- `attention_block`: an attention sublayer (projections, attention, output) in one call;
+  `attention` and `linear_rows` (x @ W + b) are its parts, and `linear_rows` serves sdp.nn.Linear.
 
-The same library holds the dense layers' inference kernels: `linear_rows` (x @ W + b) and
-`attention` (softmax(q k / sqrt(dh) + mask) v per head). Each computes every row on its own with a
-fixed sequence of operations, so a row's result never depends on the other rows of the batch: the
-exactness that micro-batched serving promises holds by construction, not by a BLAS kernel's choice.
+Each computes every row on its own with a fixed sequence of operations, so a row's result never
+depends on the other rows of the batch: the exactness that micro-batched serving promises holds by
+construction, not by a BLAS kernel's choice. Their source, rows.c, is plain C with no torch
+headers: it builds in about a second with the system C compiler (`cc`, or $CC) and needs nothing
+from outside the package index. The shared object is cached under $SDP_KERNEL_CACHE (default
+~/.cache/sdp/kernels), keyed by the source, the flags, the compiler and this CPU's flags, since it
+is built with -march=native. ctypes releases the GIL during each call.
 
 Without a compiler, or with SDP_NATIVE_KERNELS=0, `available()` is False and the layers run their
 torch paths instead (also exact, slower). SDP_NATIVE_KERNELS=moe,linear enables only those kinds;
@@ -94,8 +95,6 @@ def _build(cc: str) -> Path:
 
 @functools.cache
 def _lib() -> ctypes.CDLL | None:
-    if not ENABLED:
-        return None
     cc = _compiler()
     if cc is None:
         return None
