@@ -13,6 +13,7 @@ import torch
 from torch import Tensor, nn
 
 from sdp.config import ModelConfig, TaskSpec
+from sdp.kernels import ExpertTable
 from sdp.moe import MoELayer, RoutingRecord
 from sdp.nn import Attention, Linear, SinusoidalPosEmb
 
@@ -77,12 +78,25 @@ class DecoderBlock(nn.Module):
         x = x + self.drop(self.moe(adapt(self.ln3(x), norms, 2), task, aux, record))
         return x
 
-    def step(self, x: Tensor, mem_kv: Tensor, task: str, cond: Condition, norms: Tensor | None) -> Tensor:
-        """Inference: `forward` with the cross-attention keys and values given, mem_kv (B, 1+To, 2d)."""
+    def step(
+        self,
+        x: Tensor,
+        mem_kv: Tensor,
+        task: str,
+        cond: Condition,
+        norms: Tensor | None,
+        table: ExpertTable | None,
+    ) -> Tensor:
+        """Inference: `forward` with the cross-attention keys and values given, mem_kv (B, 1+To, 2d),
+        and the MoE's candidates checked once per chunk (`table`; None: the layer's own path)."""
         h = adapt(self.ln1(x), norms, 0)
         x = x + self.self_attn.attend(h, None, cond.self_bias)
         x = x + self.cross_attn.attend(adapt(self.ln2(x), norms, 1), mem_kv, cond.mem_bias)
-        return x + self.moe(adapt(self.ln3(x), norms, 2), task, None, cond.record)
+        h = adapt(self.ln3(x), norms, 2)
+        if table is None:
+            return x + self.moe(h, task, None, cond.record)
+        B, T, d = h.shape
+        return x + self.moe.infer(h.reshape(B * T, d), task, table, None, cond.record).view(B, T, d)
 
 
 @dataclass
@@ -94,6 +108,7 @@ class Condition:
     self_bias: Tensor  # (H, H) additive causal mask (0 or -inf)
     mem_bias: Tensor  # (H, S) additive memory mask
     norms: Tensor | None  # the task's norm adapters, (3 n_layer + 1, 2, d), or None
+    moe_tables: list[ExpertTable | None]  # per layer: the MoE's candidates for the native kernel
     record: RoutingRecord | None = None
 
 
@@ -174,8 +189,15 @@ class Denoiser(nn.Module):
             )  # (B, S-1, 2d), (steps, 1, 2d)
             kv.append([torch.cat([kv_t[i].expand(B, 1, -1), kv_f], dim=1) for i in range(len(timesteps))])
         mem_kv = [list(per_step) for per_step in zip(*kv)]  # [step][layer] (B, S, 2d)
+        tables = [b.moe.inference_table(task) if isinstance(b.moe, MoELayer) else None for b in self.blocks]
         return Condition(
-            task, mem_kv, additive(self.self_mask), additive(self.mem_mask), self.task_norms(task), record
+            task,
+            mem_kv,
+            additive(self.self_mask),
+            additive(self.mem_mask),
+            self.task_norms(task),
+            tables,
+            record,
         )
 
     def step(self, sample: Tensor, i: int, cond: Condition) -> Tensor:
@@ -185,7 +207,7 @@ class Denoiser(nn.Module):
         norms = cond.norms
         for n, block in enumerate(self.blocks):
             blk = None if norms is None else norms[3 * n : 3 * n + 3]
-            x = block.step(x, cond.mem_kv[i][n], cond.task, cond, blk)
+            x = block.step(x, cond.mem_kv[i][n], cond.task, cond, blk, cond.moe_tables[n])
         return self.head(adapt(self.ln_f(x), norms, -1))  # (B, H, Da)
 
     # -- training (and any single call) -----------------------------------------------------------

@@ -227,19 +227,7 @@ class MoELayer(nn.Module):
         router = self.routers[task]
         xf = x.reshape(B * T, d)  # (N, d)
         if not torch.is_grad_enabled() and self._native(xf):  # the whole layer in one native call
-            y, probs, idx = kernels.moe_layer(
-                xf,
-                kernels.packed_linear(router.weight, None),
-                self._table(task),
-                self.top_k,
-                self.renormalize,
-            )
-            self._count(idx)
-            if aux is not None:
-                aux.append(probs.mean(0))
-            if record is not None:
-                record.probs.append(probs)
-                record.choices.append(idx)
+            y = self.infer(xf, task, self._table(task), aux, record)
             return y.view(B, T, d)
         probs = addmm_rows(x, router.weight).reshape(B * T, -1).float().softmax(-1)  # (N, C)
         gate, idx = probs.topk(self.top_k, dim=-1)  # (N, K)
@@ -266,6 +254,33 @@ class MoELayer(nn.Module):
             hit = (key, stacked)
             self._stack_cache[task] = hit
         return hit[1]  # type: ignore[return-value]
+
+    def inference_table(self, task: str) -> kernels.ExpertTable | None:
+        """The router's candidates for `infer`, checked against the weights now (the cost grows with
+        the banks, so a chunk's steps check once: sdp.denoiser.Condition); None without the kernel."""
+        return self._table(task) if kernels.available("moe") else None
+
+    def infer(
+        self,
+        xf: Tensor,
+        task: str,
+        table: kernels.ExpertTable,
+        aux: list[Tensor] | None = None,
+        record: RoutingRecord | None = None,
+    ) -> Tensor:
+        """Inference, xf (N, d) float32 CPU -> (N, d): router, top-K, gates and experts in one native
+        call, with the candidates' `table` from `inference_table`."""
+        router = self.routers[task]
+        y, probs, idx = kernels.moe_layer(
+            xf, kernels.packed_linear(router.weight, None), table, self.top_k, self.renormalize
+        )
+        self._count(idx)
+        if aux is not None:
+            aux.append(probs.mean(0))
+        if record is not None:
+            record.probs.append(probs)
+            record.choices.append(idx)
+        return y
 
     def _table(self, task: str) -> kernels.ExpertTable:
         """The router's candidate experts for the native kernel: each bank packed once (shared by

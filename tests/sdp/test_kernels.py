@@ -11,8 +11,12 @@ import torch.nn.functional as F
 from torch.profiler import ProfilerActivity, profile
 
 from sdp import kernels
+from sdp.config import ModelConfig
 from sdp.moe import MoELayer, RoutingRecord
+from sdp.policy import SparseDiffusionPolicy
+from sdp.stages import Stage, add_task
 from tests.needs import missing_service
+from tests.sdp.conftest import make_task
 from tests.sdp.test_moe import dense_reference
 
 
@@ -143,3 +147,31 @@ def test_native_attention_equals_sdpa_and_does_not_depend_on_the_batch(S: int) -
     torch.testing.assert_close(y, ref.transpose(1, 2).reshape(B, T, H * dh), atol=1e-5, rtol=1e-5)
     alone = torch.cat([kernels.attention(q[i : i + 1], kv[i : i + 1], bias, H) for i in range(B)])
     assert torch.equal(alone, y)
+
+
+def test_predict_action_makes_the_same_calls_for_the_newest_task_of_a_grown_pool(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The newest of 6 tasks routes over 6 banks (28 experts per layer), the first over 1 bank (8):
+    predict_action runs the same torch ops and native calls for both (the MoE's candidates are
+    checked against the weights once per chunk, not once per step and layer)."""
+    torch.manual_seed(0)
+    cfg = ModelConfig(n_layer=2)
+    pol = SparseDiffusionPolicy(cfg)
+    for i in range(6):
+        spec, _, norm = make_task(f"t{i}", i % 3, cfg)
+        add_task(pol, spec, Stage.BASE if i == 0 else Stage.CONTINUAL, {spec.name: norm})
+    with torch.no_grad():
+        for layer in pol.moe_layers:
+            for router in layer.routers.values():
+                router.weight.normal_(0, 1.0)  # spread over every candidate
+    assert len(pol.moe_layers[0].routers["t5"].candidates) == 28 and len(pol.moe_layers[0].banks) == 6
+    o = {k: torch.randn(1, cfg.n_obs_steps, d) for k, d in pol.tasks["t0"].obs_dims.items()}
+    first = profiled(lambda: pol.predict_action(o, "t0", generator=torch.Generator().manual_seed(0)))
+    newest = profiled(lambda: pol.predict_action(o, "t5", generator=torch.Generator().manual_seed(0)))
+    assert first == newest and first[1]["moe_layer"] == cfg.n_layer * cfg.num_inference_steps, (first, newest)
+    checks = []
+    table = MoELayer._table
+    monkeypatch.setattr(MoELayer, "_table", lambda self, task: checks.append(task) or table(self, task))
+    pol.predict_action(o, "t5")
+    assert checks == ["t5"] * cfg.n_layer  # once per layer and chunk, whatever the number of banks
