@@ -4,8 +4,10 @@ Layout (robomimic's):
 
     data                        attrs: total (samples), env_args (JSON: env_name, env_version, type,
                                        env_kwargs with the controller configs)
-    data/demo_i                 attrs: num_samples
+    data/demo_i                 attrs: num_samples, model_file (MuJoCo XML of the states, optional)
     data/demo_i/obs/<key>       (T, D) float32, canonical key names (`object`, not `object-state`)
+    data/demo_i/obs/<cam>_image (T, H, W, 3) uint8 camera frames, upright, one frame per chunk,
+                                gzip (sdp.data.images)
     data/demo_i/actions         (T, Da) float32
     data/demo_i/rewards         (T,)   float64
     data/demo_i/dones           (T,)   int64
@@ -33,7 +35,8 @@ import h5py
 import numpy as np
 
 from sdp.data.hdf5_guard import Budget, check_tree, dataset, read_numeric, shape_of
-from sdp.data.types import DatasetError, DemoSet, Episode, canonical_obs_key
+from sdp.data.images import ImageMode, check_frames, load_frames, plan_frames, write_frames
+from sdp.data.types import DatasetError, DemoSet, Episode, canonical_obs_key, is_image_key
 
 PathOrFile = str | os.PathLike[str] | IO[bytes]
 HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
@@ -69,6 +72,10 @@ def write_demos(
             obs = g.create_group("obs")
             for key, arr in ep.obs.items():
                 obs.create_dataset(canonical_obs_key(key), data=_as_2d(arr, np.float32))
+            for key, frames in ep.images.items():
+                write_frames(obs, key, np.asarray(frames))
+            if ep.model_file is not None:
+                g.attrs["model_file"] = ep.model_file
             g.create_dataset("actions", data=np.asarray(ep.actions, dtype=np.float32))
             t = len(ep)
             rewards = np.zeros(t) if ep.rewards is None else ep.rewards
@@ -106,12 +113,19 @@ def read_demos(
     action_dim: int | None = None,
     *,
     max_bytes: int | None = None,
+    images: ImageMode = "skip",
 ) -> DemoSet:
     """Read and validate a robomimic HDF5 file (a path or a binary file object).
 
     `obs_keys` (canonical or alias names) selects observations; all of them must be in every demo.
     None reads every low-dimensional key. With `action_dim`, every demo's actions must have it.
     Raises DatasetError naming the offending field for any malformed content.
+
+    Camera keys (`<camera>_image`, sdp.data.images) go to `Episode.images`, not `obs`. Those named in
+    `obs_keys` are read. With `obs_keys` None, every camera key in the file is checked from its
+    metadata and, by `images`: "skip" (the default) reads none of its frames, "read" reads them all,
+    "scan" reads each chunk once and drops it (what the upload validator does: every frame is proved
+    to decompress, in the memory of one). `DemoSet.image_shapes` lists the checked ones either way.
 
     Safe for untrusted files: nothing outside the file is read (links, external raw storage and
     virtual datasets are refused, see sdp.data.hdf5_guard), only numeric arrays are read, and every
@@ -127,12 +141,12 @@ def read_demos(
             raise DatasetError("the data group holds no demonstrations (no data/demo_* groups)", field="data")
         if "total" in data.attrs:
             budget.count(data, "total", "data.attrs/total")
-        plans = [_plan_episode(data, n, wanted, action_dim, budget) for n in names]
+        plans = [_plan_episode(data, n, wanted, action_dim, budget, images) for n in names]
         _check_alike(plans)
         env_args = _env_args(data, budget)
         masks = _masks(f, budget)
         episodes = [_load(p) for p in plans]
-    return DemoSet(episodes=episodes, env_args=env_args, masks=masks)
+    return DemoSet(episodes=episodes, env_args=env_args, masks=masks, image_shapes=plans[0].image_shapes)
 
 
 def demo_names(data: h5py.Group) -> list[str]:
@@ -195,13 +209,21 @@ class _Planned:
     extras: dict[str, h5py.Dataset] = field(default_factory=dict)  # rewards / dones / states
     obs_dims: dict[str, int] = field(default_factory=dict)
     action_dim: int = 0
+    images: dict[str, tuple[h5py.Dataset, ImageMode]] = field(default_factory=dict)  # camera key -> how
+    image_shapes: dict[str, tuple[int, int, int]] = field(default_factory=dict)  # camera key -> (H, W, 3)
+    model_file: str | None = None
 
 
 EXTRAS = {"rewards": np.float64, "dones": np.int64, "states": np.float64}  # read as these dtypes
 
 
 def _plan_episode(
-    data: h5py.Group, name: str, wanted: list[str] | None, action_dim: int | None, budget: Budget
+    data: h5py.Group,
+    name: str,
+    wanted: list[str] | None,
+    action_dim: int | None,
+    budget: Budget,
+    images: ImageMode = "skip",
 ) -> _Planned:
     g = data[name]
     where = f"data/{name}"
@@ -234,7 +256,16 @@ def _plan_episode(
                 f"{name} says num_samples={n} but has {t} actions", field=f"{where}.attrs/num_samples"
             )
     plan = _Planned(name=name, t=t, actions=actions, action_dim=da)
-    _plan_obs(plan, g["obs"], where, wanted, budget)
+    _plan_obs(plan, g["obs"], where, wanted, budget, images)
+    if "model_file" in g.attrs:
+        raw = budget.attr(g, "model_file", f"{where}.attrs/model_file")
+        if isinstance(raw, bytes):
+            raw = raw.decode("utf-8", "replace")
+        if not isinstance(raw, str):
+            raise DatasetError(
+                f"{name}.attrs['model_file'] must be the model's XML text", field=f"{where}.attrs/model_file"
+            )
+        plan.model_file = raw
     for key, dtype in EXTRAS.items():
         if key not in g:
             continue
@@ -250,22 +281,32 @@ def _plan_episode(
 
 
 def _plan_obs(
-    plan: _Planned, group: h5py.Group, where: str, wanted: list[str] | None, budget: Budget
+    plan: _Planned,
+    group: h5py.Group,
+    where: str,
+    wanted: list[str] | None,
+    budget: Budget,
+    images: ImageMode = "skip",
 ) -> None:
     present = {canonical_obs_key(k): k for k in reversed(list(group.keys()))}  # canonical -> stored
-    if wanted is None:  # every low-dimensional array; images and nested groups are not read
-        keys = sorted(
-            k
-            for k, stored in present.items()
-            if isinstance(group[stored], h5py.Dataset) and group[stored].ndim <= 2
-        )
+    if wanted is None:  # every low-dimensional array and every camera key; nested groups are not read
+        datasets = [k for k, stored in present.items() if isinstance(group[stored], h5py.Dataset)]
+        keys = sorted(k for k in datasets if not is_image_key(k) and group[present[k]].ndim <= 2)
+        cameras = {k: images for k in sorted(datasets) if is_image_key(k)}
     else:
-        keys = wanted
-        for key in keys:
+        for key in wanted:
             if key not in present:
                 raise DatasetError(
                     f"obs key {key!r} is missing (the file has {sorted(present)})", field=f"{where}/obs/{key}"
                 )
+        keys = [k for k in wanted if not is_image_key(k)]
+        cameras = {k: "read" for k in wanted if is_image_key(k)}
+    for key, mode in cameras.items():
+        ds, hw3 = plan_frames(group, present[key], plan.t, f"{where}/obs/{key}")
+        if mode != "skip":
+            budget.charge(f"{where}/obs/{key}", shape_of(ds, f"{where}/obs/{key}"), 1)
+        plan.images[key] = (ds, mode)
+        plan.image_shapes[key] = hw3
     for key in keys:
         ds = dataset(group, present[key], f"{where}/obs/{key}")
         shape = shape_of(ds, f"{where}/obs/{key}")
@@ -299,6 +340,18 @@ def _check_alike(plans: list[_Planned]) -> None:
             raise DatasetError(
                 f"{p.name} and {first.name} have different obs keys ({missing})", field=f"data/{p.name}/obs"
             )
+        for key, hw3 in p.image_shapes.items():
+            if key in first.image_shapes and hw3 != first.image_shapes[key]:
+                raise DatasetError(
+                    f"camera frames {key!r} are {hw3} in {p.name} but {first.image_shapes[key]} in {first.name}",
+                    field=f"data/{p.name}/obs/{key}",
+                )
+        if set(p.image_shapes) != set(first.image_shapes):
+            missing = sorted(set(first.image_shapes) ^ set(p.image_shapes))
+            raise DatasetError(
+                f"{p.name} and {first.name} have different camera keys ({missing})",
+                field=f"data/{p.name}/obs",
+            )
         if p.action_dim != first.action_dim:
             raise DatasetError(
                 f"{p.name} has {p.action_dim}-dim actions, {first.name} {first.action_dim}-dim",
@@ -316,13 +369,20 @@ def _load(plan: _Planned) -> Episode:
         arr = _as_2d(read_numeric(ds, f"{where}/obs/{key}", np.float32), np.float32)
         check_finite(arr, f"{where}/obs/{key}")
         obs[key] = arr
+    frames: dict[str, np.ndarray] = {}
+    for key, (ds, mode) in plan.images.items():
+        arr = load_frames(ds, f"{where}/obs/{key}", mode)
+        if arr is not None:
+            frames[key] = arr
     extras: dict[str, np.ndarray | None] = dict.fromkeys(EXTRAS)
     for key, ds in plan.extras.items():
         arr = read_numeric(ds, f"{where}/{key}", EXTRAS[key])
         if key != "dones":
             check_finite(arr, f"{where}/{key}")
         extras[key] = arr
-    return Episode(obs=obs, actions=actions, name=plan.name, **extras)
+    return Episode(
+        obs=obs, actions=actions, name=plan.name, images=frames, model_file=plan.model_file, **extras
+    )
 
 
 def _masks(f: h5py.File, budget: Budget) -> dict[str, list[str]]:
@@ -363,7 +423,21 @@ def _check_episode(ep: Episode, where: str) -> None:
     t = len(ep)
     if t == 0:
         raise DatasetError(f"{where} is empty", field=f"{where}.actions")
+    for key, frames in ep.images.items():
+        if not is_image_key(key):
+            raise DatasetError(
+                f"{where} images {key!r} is not a camera key (`<camera>_image`)",
+                field=f"{where}.images.{key}",
+            )
+        if key in ep.obs:
+            raise DatasetError(f"{where} has {key!r} in both obs and images", field=f"{where}.obs.{key}")
+        check_frames(frames, t, f"{where}.images.{key}")
     for key, arr in ep.obs.items():
+        if is_image_key(key):
+            raise DatasetError(
+                f"{where} obs {key!r} is a camera key: its frames go in Episode.images",
+                field=f"{where}.obs.{key}",
+            )
         if np.asarray(arr).shape[0] != t:
             raise DatasetError(
                 f"{where} obs {key!r} has {np.asarray(arr).shape[0]} steps, actions {t}",

@@ -15,6 +15,22 @@ OBS_KEY_ALIASES: dict[str, str] = {"object-state": "object"}
 DEFAULT_OBS_KEYS: tuple[str, ...] = ("object", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
 
 
+# robomimic names a camera's RGB observation `<camera>_image` (`agentview_image`,
+# `robot0_eye_in_hand_image`): uint8 (T, H, W, 3) per episode, upright (row 0 is the top of the
+# picture; robosuite renders bottom-up and robomimic flips its frames before storing them).
+IMAGE_SUFFIX = "_image"
+
+
+def is_image_key(key: str) -> bool:
+    """Whether an observation key names camera frames (robomimic's `<camera>_image`)."""
+    return key.endswith(IMAGE_SUFFIX)
+
+
+def image_key(camera: str) -> str:
+    """The observation key of a camera's frames: `agentview` -> `agentview_image`."""
+    return camera + IMAGE_SUFFIX
+
+
 def canonical_obs_key(key: str) -> str:
     """Map an observation key to its canonical name (`object-state` -> `object`)."""
     return OBS_KEY_ALIASES.get(key, key)
@@ -46,6 +62,8 @@ class Episode:
     dones: np.ndarray | None = None  # (T,)
     states: np.ndarray | None = None  # (T, S) flattened MuJoCo states
     name: str = ""  # e.g. "demo_3"
+    images: dict[str, np.ndarray] = field(default_factory=dict)  # `<camera>_image` -> (T, H, W, 3) uint8
+    model_file: str | None = None  # the MuJoCo model XML the states belong to (robomimic's attr)
 
     def __len__(self) -> int:
         return int(self.actions.shape[0])
@@ -58,6 +76,16 @@ class DemoSet:
     episodes: list[Episode]
     env_args: dict[str, Any] = field(default_factory=dict)  # robomimic data.attrs["env_args"]
     masks: dict[str, list[str]] = field(default_factory=dict)  # e.g. {"train": [...], "valid": [...]}
+    # camera key -> (H, W, 3) of its frames in the file, whether or not they were read; filled from
+    # the episodes' images when not given
+    image_shapes: dict[str, tuple[int, int, int]] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not self.image_shapes and self.episodes:
+            self.image_shapes = {
+                k: (int(v.shape[1]), int(v.shape[2]), int(v.shape[3]))
+                for k, v in self.episodes[0].images.items()
+            }
 
     @property
     def n_samples(self) -> int:

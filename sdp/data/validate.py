@@ -2,8 +2,8 @@
 
     python -m sdp.data.validate FILE [--max-bytes N] [--memory-bytes M]
 
-Prints one JSON line: the file's summary ({"n_demos", "n_samples", "obs_dims", "action_dim",
-"env_args"}, exit 0), or {"error", "field"} (exit 2) for a malformed file. With --memory-bytes the
+Prints one JSON line: the file's summary ({"n_demos", "n_samples", "obs_dims", "image_shapes",
+"action_dim", "env_args"}, exit 0), or {"error", "field"} (exit 2) for a malformed file. With --memory-bytes the
 process limits its own address space first (RLIMIT_AS), so that a file that needs more memory to
 read fails here, with a MemoryError reported as {"error", "field": "file", "memory": true} (exit 3),
 and never in the process that asked. `validate_file` is the caller's side.
@@ -26,11 +26,13 @@ EXIT_INVALID, EXIT_MEMORY = 2, 3
 def summary(path: str, max_bytes: int | None) -> dict[str, Any]:
     from sdp.data.robomimic import read_demos
 
-    demos = read_demos(path, max_bytes=max_bytes)
+    # camera frames are scanned (each chunk decompressed once, then dropped), not kept in memory
+    demos = read_demos(path, max_bytes=max_bytes, images="scan")
     return {
         "n_demos": len(demos.episodes),
         "n_samples": demos.n_samples,
         "obs_dims": demos.obs_dims,
+        "image_shapes": {k: list(v) for k, v in demos.image_shapes.items()},
         "action_dim": demos.action_dim,
         "env_args": demos.env_args,
     }

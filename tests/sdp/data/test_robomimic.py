@@ -81,12 +81,17 @@ def test_object_state_in_file_is_read_as_object_and_1d_obs_become_columns(tmp_pa
         g.create_dataset("actions", data=np.zeros((4, 7)))
     demos = read_demos(path)
     ep = demos.episodes[0]
-    assert set(ep.obs) == {"object", "gripper"}  # images are skipped: low-dim only
+    assert set(ep.obs) == {"object", "gripper"} and ep.images == {}  # low-dim obs; frames not read
     assert ep.obs["gripper"].shape == (4, 1) and ep.obs["object"].dtype == np.float32
     assert demos.env_args == {} and demos.masks == {}
+    assert demos.image_shapes == {"agentview_image": (8, 8, 3)}  # checked, see test_images.py
+    named = read_demos(path, obs_keys=["agentview_image"]).episodes[0]
+    assert named.obs == {} and named.images["agentview_image"].shape == (4, 8, 8, 3)
+    with h5py.File(path, "a") as f:
+        f["data/demo_0/obs"].create_dataset("agentview_depth", data=np.zeros((4, 8, 8, 1), dtype=np.float32))
     with pytest.raises(DatasetError, match="low-dimensional") as err:
-        read_demos(path, obs_keys=["agentview_image"])
-    assert err.value.field == "data/demo_0/obs/agentview_image"
+        read_demos(path, obs_keys=["agentview_depth"])
+    assert err.value.field == "data/demo_0/obs/agentview_depth"
 
 
 def test_split_is_seeded_and_keeps_one_valid():
