@@ -209,7 +209,7 @@ def test_ctrl_c_offers_to_cancel_the_job(served: Served, learned: Learned) -> No
     job_id = line.split("queued job ", 1)[1].split()[0]
     time.sleep(1.0)  # following now
     proc.send_signal(signal.SIGINT)
-    out, err = proc.communicate("y\n", timeout=60)
+    out, err = proc.communicate("y\n", timeout=180)  # a loaded 2-core CI box answers slowly
     assert proc.returncode == 130, err
     assert "Cancel the job?" in out and f"cancel requested: job {job_id}" in out
     with Client(served.url) as client:
