@@ -15,6 +15,8 @@ the simulator state. That matters for three reasons:
   reseeds the env's generator *in place* before resetting. The placement samplers hold a reference
   to that generator, so reassigning `env.rng` would not work. A reset costs ~5 ms, a fresh env ~0.5 s.
 - `object-state` is also exposed as `object` (robomimic's name).
+- With `cameras` (sdp.sim.cameras.Cameras), each observation also holds `<camera>_image` frames,
+  (H, W, 3) uint8 upright, rendered once per observed state; without, nothing is rendered.
 
 Observation quaternions are (x, y, z, w), as robosuite gives them.
 """
@@ -29,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from sdp.data.types import canonical_obs_key
+from sdp.sim.cameras import CameraRenderer, Cameras
 
 ROBOT = "Panda"
 ENV_VERSION = "1.5.2"  # the robosuite version these tasks were built and tuned with
@@ -126,18 +129,23 @@ def env_args(task: str, seed: int = 0) -> dict[str, Any]:
     }
 
 
-def make_env(task: str, seed: int = 0, **overrides: Any) -> SimEnv:
-    """Build the env of a short task name (see TASKS) or robosuite env name. `overrides` go to robosuite.make."""
+def make_env(task: str, seed: int = 0, cameras: Cameras | None = None, **overrides: Any) -> SimEnv:
+    """Build the env of a short task name (see TASKS) or robosuite env name. `overrides` go to
+    robosuite.make; `cameras` adds their frames to the observations."""
     args = env_args(task, seed)
     args["env_kwargs"].update(overrides)
-    return make_env_from_args(args)
+    return make_env_from_args(args, cameras=cameras)
 
 
-def make_env_from_args(env_args: dict[str, Any], seed: int | None = None) -> SimEnv:
+def make_env_from_args(
+    env_args: dict[str, Any], seed: int | None = None, cameras: Cameras | None = None
+) -> SimEnv:
     """Rebuild an env from robomimic-style env_args; `seed` overrides the recorded construction seed.
 
-    Rendering and camera settings are forced headless and low-dim whatever the file says, since the
-    observations this project reads are low-dim.
+    robosuite is built headless and low-dim whatever the file says. Frames come from `cameras` only
+    (sdp.sim.cameras renders them, once per state, not robosuite's camera observables); pass
+    `Cameras.from_env_args(env_args)` to render what a file recorded. The returned env's env_args
+    record `cameras` as robomimic does.
     """
     import robosuite
 
@@ -158,13 +166,19 @@ def make_env_from_args(env_args: dict[str, Any], seed: int | None = None) -> Sim
         kwargs["seed"] = int(seed)
     kwargs.setdefault("seed", 0)
     env = robosuite.make(env_args["env_name"], **kwargs)
+    # robosuite hides its visualization sites (the gripper's target marker, ...) in reset(), not at
+    # construction: hide them now, so that a state rendered before the first reset (a replay) looks
+    # as it did live. Only site colours change; the physics does not see them.
+    env.visualize(vis_settings={vis: False for vis in env._visualizations})
     out_args = {
         "env_name": env_args["env_name"],
         "env_version": env_args.get("env_version", ENV_VERSION),
         "type": 1,
         "env_kwargs": kwargs,
     }
-    return SimEnv(env, out_args)
+    if cameras is not None:
+        out_args = cameras.record(out_args)
+    return SimEnv(env, out_args, cameras)
 
 
 def _quiet_robosuite() -> None:
@@ -175,7 +189,7 @@ def _quiet_robosuite() -> None:
 class SimEnv:
     """A robosuite env whose observations are a pure function of the simulator state."""
 
-    def __init__(self, env: Any, env_args: dict[str, Any]):
+    def __init__(self, env: Any, env_args: dict[str, Any], cameras: Cameras | None = None):
         self.env = env  # the robosuite env
         self.env_args = env_args  # JSON-able; make_env_from_args(env_args) rebuilds it
         self.env_name: str = env_args["env_name"]
@@ -184,6 +198,8 @@ class SimEnv:
         self.max_steps: int = spec.max_steps if spec else OTHER_ENV_MAX_STEPS
         self.action_dim: int = int(env.action_dim)
         self.t = 0  # steps since the last reset
+        self.cameras = cameras  # frames added to each observation, None: none rendered
+        self.renderer = CameraRenderer(env, cameras) if cameras is not None else None
 
     # -- episode control -------------------------------------------------------------------------
 
@@ -228,6 +244,8 @@ class SimEnv:
                 obs[modality] = np.concatenate(values)
         for k in list(obs):
             obs.setdefault(canonical_obs_key(k), obs[k])
+        if self.renderer is not None:
+            obs.update(self.renderer.render())
         return obs
 
     def is_success(self) -> bool:
@@ -248,6 +266,19 @@ class SimEnv:
         self.env.sim.set_state_from_flattened(state)
         return self.observe()
 
+    def render_state(self, state: np.ndarray) -> dict[str, np.ndarray]:
+        """Set a flattened state (no stepping) and return its camera frames only (no low-dim
+        observations): the frames `observe()` gives for that state, bit for bit."""
+        if self.renderer is None:
+            raise ValueError("this env renders no cameras: build it with cameras=Cameras(...)")
+        state = np.asarray(state, dtype=np.float64).reshape(-1)
+        expected = self.get_state().shape[0]
+        if state.shape[0] != expected:
+            raise ValueError(f"state has {state.shape[0]} entries, this env's states have {expected}")
+        self.env.sim.set_state_from_flattened(state)
+        self.env.sim.forward()
+        return self.renderer.render()
+
     def model_xml(self) -> str:
         """The MuJoCo model as XML, as robosuite's DataCollectionWrapper stores it (`model_file`)."""
         return self.env.sim.model.get_xml()
@@ -264,6 +295,8 @@ class SimEnv:
         return env_layout(self.env)
 
     def close(self) -> None:
+        if self.renderer is not None:
+            self.renderer.close()
         self.env.close()
 
 

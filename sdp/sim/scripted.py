@@ -24,11 +24,14 @@ import abc
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from sdp.data.types import DemoSet, Episode
+from sdp.data.types import DemoSet, Episode, is_image_key
+
+if TYPE_CHECKING:
+    from sdp.sim.cameras import Cameras
 
 POS_SCALE = 0.05  # metres per unit of position action
 ROT_SCALE = 0.5  # radians per unit of rotation action
@@ -583,6 +586,7 @@ def collect_demos(
     jitter: float = 0.0,
     max_steps: int | None = None,
     progress: Callable[[int, int, int], None] | None = None,
+    cameras: Cameras | None = None,
 ) -> tuple[DemoSet, CollectStats]:
     """Run the scripted demonstrator for `episodes` attempts and keep the successful ones.
 
@@ -590,6 +594,11 @@ def collect_demos(
     the executed arm actions (the gripper is left clean); the *clean* action is recorded, so the data
     shows how to recover from perturbations (as in DART). `jitter` in [0, 1] varies the waypoints per
     episode. Each kept demo ends at its first successful step. `progress(done, total, kept)`.
+
+    With `cameras` (sdp.sim.cameras.Cameras), each step's frames are recorded into `Episode.images`
+    as the demonstrator acts (it acts on the state, not on them, so the demos are the same with or
+    without). Each episode keeps its states and the model XML they belong to (`model_file`), so that
+    frames can be rendered later from the states (sdp.sim.render_states).
     """
     from sdp.seeding import episode_seed
     from sdp.sim.envs import make_env
@@ -599,7 +608,7 @@ def collect_demos(
     if noise < 0:
         raise ValueError(f"noise must be >= 0, got {noise}")
     t0 = time.perf_counter()
-    env = make_env(task, seed)
+    env = make_env(task, seed, cameras=cameras)
     policy = make_scripted_policy(task, env.layout(), jitter=jitter)
     cap = int(max_steps or env.max_steps)
     stats = CollectStats()
@@ -622,12 +631,14 @@ def collect_demos(
         stats.attempted += 1
         if success:
             t = len(actions)
-            keys = [k for k in frames[0] if k != "object-state"]
+            keys = [k for k in frames[0] if k != "object-state" and not is_image_key(k)]
             rewards = np.zeros(t)
             rewards[-1] = 1.0
             kept.append(
                 Episode(
                     obs={k: np.stack([f[k] for f in frames]).astype(np.float32).reshape(t, -1) for k in keys},
+                    images={k: np.stack([f[k] for f in frames]) for k in (cameras.keys if cameras else ())},
+                    model_file=env.model_xml(),
                     actions=np.stack(actions).astype(np.float32),
                     rewards=rewards,
                     dones=rewards.astype(np.int64),

@@ -61,13 +61,24 @@ def generate(
     valid_fraction: float = typer.Option(
         0.1, "--valid-fraction", min=0.0, max=0.99, help="Fraction of kept demos listed in mask/valid."
     ),
+    cameras: str | None = typer.Option(
+        None,
+        "--cameras",
+        help="Record camera frames too: comma-separated robosuite camera names, e.g. "
+        "agentview,robot0_eye_in_hand (stored as <camera>_image). Default: no cameras, state only.",
+    ),
+    image_size: int = typer.Option(
+        84, "--image-size", min=1, help="Height and width of the camera frames, in pixels (with --cameras)."
+    ),
 ) -> None:
     """Run a scripted demonstrator and write the successful episodes as a robomimic HDF5 file.
 
     The file has data/demo_i/{obs/<key>, actions, rewards, dones, states}, the env_args needed to
-    rebuild the environment, and mask/train and mask/valid. Example:
+    rebuild the environment, each demo's model_file, and mask/train and mask/valid. With --cameras,
+    also data/demo_i/obs/<camera>_image, uint8 (T, H, W, 3), upright as in robomimic. Example:
 
         sdp demos generate --task lift --episodes 100 --out lift.hdf5
+        sdp demos generate --task lift --episodes 50 --cameras agentview,robot0_eye_in_hand --out lift_im84.hdf5
     """
     import logging
     import time
@@ -88,6 +99,7 @@ def generate(
         raise typer.BadParameter(
             f"unknown task {task!r}: expected one of {', '.join(TASK_NAMES)}", param_hint="--task"
         )
+    cams = _cameras(cameras, image_size) if cameras is not None else None
     t0 = time.perf_counter()
     with Progress(
         TextColumn(f"[bold]{task}[/bold]"),
@@ -103,9 +115,19 @@ def generate(
         def progress(done: int, total: int, kept: int) -> None:
             bar.update(job, completed=done, kept=kept)
 
-        demos, stats = collect_demos(
-            task, episodes, seed=seed, noise=noise, jitter=jitter, max_steps=max_steps, progress=progress
-        )
+        try:
+            demos, stats = collect_demos(
+                task,
+                episodes,
+                seed=seed,
+                noise=noise,
+                jitter=jitter,
+                max_steps=max_steps,
+                progress=progress,
+                cameras=cams,
+            )
+        except ValueError as exc:  # e.g. a camera the env does not have
+            raise typer.BadParameter(str(exc), param_hint="--cameras") from None
     if not demos.episodes:
         console.print(f"[red]no successful episode out of {stats.attempted}; nothing written[/red]")
         raise typer.Exit(code=1)
@@ -118,3 +140,81 @@ def generate(
         f"mean length {stats.mean_length:.1f} steps (cap {cap}), {demos.n_samples} samples, "
         f"wall time {wall:.1f} s -> {out}"
     )
+
+
+@demos_app.command("render")
+def render(
+    dataset: Path = typer.Argument(
+        ..., help="A robomimic HDF5 file with data/demo_i/states (e.g. a state-only one)."
+    ),
+    out: Path = typer.Option(
+        ..., "--out", "-o", help="Output file: the input plus the frames; overwritten if it exists."
+    ),
+    cameras: str = typer.Option(
+        "agentview,robot0_eye_in_hand",
+        "--cameras",
+        help="Comma-separated robosuite camera names to render (stored as <camera>_image).",
+    ),
+    image_size: int = typer.Option(
+        84, "--image-size", min=1, help="Height and width of the frames, in pixels."
+    ),
+    workers: int = typer.Option(1, "--workers", "-w", min=1, help="Processes rendering demos in parallel."),
+) -> None:
+    """Add camera frames to an existing file by replaying its recorded states (robomimic's
+    dataset_states_to_obs): each demo's model_file is loaded when it differs from the env its
+    env_args build, each state is set and rendered. The frames equal those recorded live. Example:
+
+        sdp demos render lift.hdf5 --cameras agentview,robot0_eye_in_hand --image-size 84 --workers 2 --out lift_im84.hdf5
+    """
+    import logging
+
+    logging.getLogger("robosuite_logs").addFilter(lambda record: record.levelno >= logging.ERROR)
+
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from sdp.data.types import DatasetError
+    from sdp.sim.render_states import render_states
+
+    console = Console()
+    cams = _cameras(cameras, image_size)
+    if not dataset.exists():
+        raise typer.BadParameter(f"no such file: {dataset}", param_hint="DATASET")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with Progress(
+        TextColumn("[bold]render[/bold]"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("demos"),
+        TimeRemainingColumn(),
+        console=console,
+    ) as bar:
+        job = bar.add_task("demos", total=None)
+
+        def progress(done: int, total: int) -> None:
+            bar.update(job, completed=done, total=total)
+
+        try:
+            stats = render_states(dataset, out, cams, workers=workers, progress=progress)
+        except DatasetError as exc:
+            console.print(f"[red]{dataset}: {exc} ({exc.field})[/red]")
+            raise typer.Exit(code=2) from None
+        except ValueError as exc:  # e.g. a camera the env does not have
+            raise typer.BadParameter(str(exc), param_hint="--cameras") from None
+    console.print(
+        f"rendered {stats.frames} states x {len(cams.names)} cameras of {stats.demos} demos at "
+        f"{image_size}x{image_size} in {stats.wall_time:.1f} s ({stats.states_per_s:.1f} states/s, "
+        f"{stats.workers} workers) -> {out}"
+    )
+
+
+def _cameras(text: str, size: int):  # -> sdp.sim.cameras.Cameras (imported late: --help stays fast)
+    from sdp.sim.cameras import Cameras, parse_cameras
+
+    names = parse_cameras(text)
+    if not names:
+        raise typer.BadParameter("name at least one camera, e.g. agentview", param_hint="--cameras")
+    try:
+        return Cameras(names, size, size)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--cameras") from None
