@@ -40,6 +40,7 @@ from sdp.config import ModelConfig, TrainConfig  # noqa: E402
 from sdp.data.robomimic import read_demos, write_demos  # noqa: E402
 from sdp.pipeline import run_stage  # noqa: E402
 from sdp.policy import SparseDiffusionPolicy  # noqa: E402
+from sdp.usage import task_expert_mi  # noqa: E402
 
 DEMO_SEED = {"lift": 0, "can": 1, "square": 2, "stack": 3, "milk": 4, "bread": 5, "cereal": 6}
 EVAL_SEED = 100_000  # evaluations: episode_seed(EVAL_SEED, i), disjoint from the demos' seeds
@@ -101,6 +102,41 @@ def _units() -> list[Unit]:
             Unit(f"{task}/mt-t7", task, "transfer", "mt", steps, "default transfer from the multitask base")
         )
     u.append(Unit("bread/scratch", "bread", "base", None, steps, "from scratch, same steps (the bar)"))
+    # the MI study (Deliver 4): the continual can stage after lift/default with and without the MI
+    # term, 3 seeds each (TrainConfig.seed: new experts' init, batches, noise), 1500 steps
+    for seed in (1, 2, 3):
+        for arm, mi in (("on", True), ("off", False)):
+            u.append(
+                Unit(
+                    f"mi/{arm}-s{seed}",
+                    "can",
+                    "continual",
+                    "lift/default",
+                    1500,
+                    f"continual can, MI {arm}, seed {seed}",
+                    train={"seed": seed},
+                    stage_opts={"with_mi": mi},
+                )
+            )
+    # bread at twice the steps: does transfer reach 0.6 where it already beat scratch at 1000?
+    u.append(
+        Unit(
+            "bread/mt-t7-2k", "bread", "transfer", "mt", 2 * steps, "default transfer from the multitask base"
+        )
+    )
+    u.append(Unit("bread/scratch-2k", "bread", "base", None, 2 * steps, "from scratch, same steps (the bar)"))
+    # from the Deliver-0 chain (lift/default -> can/chain, both 3000 steps)
+    for task in ("bread", "stack"):
+        u.append(
+            Unit(
+                f"{task}/chain-t7",
+                task,
+                "transfer",
+                "can/chain",
+                steps,
+                "default transfer from the default chain",
+            )
+        )
     for task in ("stack", "milk"):  # stack: not in the library; milk: can's sibling (same keys, own bin)
         u.append(Unit(f"{task}/scratch", task, "base", None, steps, "from scratch, same steps (the bar)"))
         arms = {
@@ -228,6 +264,8 @@ class Study:
         rec["final"] = final
         rec["old"] = {t: self.evaluate(self.folder(unit.name), t, unit.episodes) for t in unit.eval_old}
         rec["also"] = {t: self.evaluate(self.folder(unit.name), t, unit.episodes) for t in others}
+        # task-expert mutual information per layer over every task now in the policy
+        rec["mi"] = {k: task_expert_mi(policy, k) for k in ("frequency", "usage")}
         rec["wall_s"] = round(time.perf_counter() - t0, 1)
         print(f"{unit.name}: {final['success_rate']:.2f} {final['ci95']} n={final['n_episodes']}", flush=True)
         self.save()
@@ -256,7 +294,7 @@ def table(state: dict[str, Any]) -> str:
         "| Unit | What varies | Trainable | Share | Train wall | Final loss | Best val loss (step) | Success |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    curves, old = [], []
+    curves, old, mis = [], [], []
     for name, rec in state.items():
         if "final" not in rec:
             continue
@@ -273,11 +311,16 @@ def table(state: dict[str, Any]) -> str:
             curves.append(f"- {name}: {pts}")
         old += [f"- {t} after {name}: {_cell(r)}" for t, r in rec.get("old", {}).items()]
         old += [f"- {t} in {name} (trained with it): {_cell(r)}" for t, r in rec.get("also", {}).items()]
+        if rec.get("mi"):
+            mi = ", ".join(f"{x:.3f}" for x in rec["mi"]["frequency"])
+            mis.append(f"- {name}: I(T; E) per layer (top-K counts) {mi} nats")
     out = "\n".join(rows)
     if curves:
         out += "\n\nSuccess during training (EMA weights of that step):\n\n" + "\n".join(curves)
     if old:
         out += "\n\nEarlier tasks after the stage:\n\n" + "\n".join(old)
+    if mis:
+        out += "\n\nTask-expert mutual information after the stage (all its tasks):\n\n" + "\n".join(mis)
     return out
 
 

@@ -70,3 +70,22 @@ def golden_actions(policy: SparseDiffusionPolicy, task: str) -> Tensor:
     """(GOLDEN_BATCH, Ta, Da) actions for the golden observations with a fixed seed."""
     gen = torch.Generator().manual_seed(GOLDEN_SEED)
     return policy.predict_action(golden_observations(policy, task), task, generator=gen).cpu()
+
+
+def task_expert_mi(policy: SparseDiffusionPolicy, stat: str = "frequency") -> list[float]:
+    """I(T; E^n) per MoE layer, in nats, over every task of the policy, from the statistics stored
+    with their routers (compute_usage): `frequency` counts top-K selections (the paper's Appendix A),
+    `usage` is the mean router probability (what the MI loss sees). 0 with fewer than two tasks."""
+    from sdp.mi_loss import mutual_information, task_expert_matrix
+
+    out = []
+    for layer in policy.moe_layers:
+        routers = {t: r for t, r in layer.routers.items() if t in policy.tasks}
+        if len(routers) < 2:
+            out.append(0.0)
+            continue
+        rows = {t: getattr(r, stat).detach().float().cpu() for t, r in routers.items()}
+        cands = {t: r.candidates for t, r in routers.items()}
+        ids = sorted({e for c in cands.values() for e in c})
+        out.append(float(mutual_information(task_expert_matrix(rows, cands, ids))))
+    return out
