@@ -147,6 +147,7 @@ class CameraRenderer:
         sim = self.env.sim
         if sim is not self._sim:
             self._attach(sim)
+        sim._render_context_offscreen.gl_ctx.make_current()  # this env's GL context, not the newest one
         cams, h, w = self.cameras, self.cameras.height, self.cameras.width
         model = sim.model._model
         saved = None
