@@ -19,7 +19,7 @@ import h5py
 import numpy as np
 
 from sdp.data.hdf5_guard import UNREADABLE, dataset, shape_of
-from sdp.data.types import DatasetError
+from sdp.data.types import DatasetError, is_image_key
 
 COMPRESSION = "gzip"
 COMPRESSION_LEVEL = 4  # gzip 1..9; see benchmarks/render.py for size and speed
@@ -31,6 +31,47 @@ def check_frames(arr: np.ndarray, t: int, where: str) -> np.ndarray:
     a = np.asarray(arr)
     _check_shape(a.dtype, tuple(a.shape), t, where)
     return np.ascontiguousarray(a)
+
+
+def check_episode_frames(
+    images: dict[str, np.ndarray], obs: dict[str, np.ndarray], t: int, where: str
+) -> None:
+    """An in-memory episode's frames about to be written, and no camera key among its `obs`."""
+    for key, frames in images.items():
+        if not is_image_key(key):
+            raise DatasetError(
+                f"{where} images {key!r} is not a camera key (`<camera>_image`)",
+                field=f"{where}.images.{key}",
+            )
+        if key in obs:
+            raise DatasetError(f"{where} has {key!r} in both obs and images", field=f"{where}.obs.{key}")
+        check_frames(frames, t, f"{where}.images.{key}")
+    for key in obs:
+        if is_image_key(key):
+            raise DatasetError(
+                f"{where} obs {key!r} is a camera key: its frames go in Episode.images",
+                field=f"{where}.obs.{key}",
+            )
+
+
+def check_same_cameras(
+    name: str,
+    shapes: dict[str, tuple[int, int, int]],
+    first: str,
+    first_shapes: dict[str, tuple[int, int, int]],
+) -> None:
+    """Demo `name` has the camera keys of demo `first`, each with its (H, W, 3)."""
+    for key, hw3 in shapes.items():
+        if key in first_shapes and hw3 != first_shapes[key]:
+            raise DatasetError(
+                f"camera frames {key!r} are {hw3} in {name} but {first_shapes[key]} in {first}",
+                field=f"data/{name}/obs/{key}",
+            )
+    if set(shapes) != set(first_shapes):
+        missing = sorted(set(first_shapes) ^ set(shapes))
+        raise DatasetError(
+            f"{name} and {first} have different camera keys ({missing})", field=f"data/{name}/obs"
+        )
 
 
 def write_frames(group: h5py.Group, key: str, frames: np.ndarray) -> h5py.Dataset:

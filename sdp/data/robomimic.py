@@ -35,7 +35,14 @@ import h5py
 import numpy as np
 
 from sdp.data.hdf5_guard import Budget, check_tree, dataset, read_numeric, shape_of
-from sdp.data.images import ImageMode, check_frames, load_frames, plan_frames, write_frames
+from sdp.data.images import (
+    ImageMode,
+    check_episode_frames,
+    check_same_cameras,
+    load_frames,
+    plan_frames,
+    write_frames,
+)
 from sdp.data.types import DatasetError, DemoSet, Episode, canonical_obs_key, is_image_key
 
 PathOrFile = str | os.PathLike[str] | IO[bytes]
@@ -340,18 +347,7 @@ def _check_alike(plans: list[_Planned]) -> None:
             raise DatasetError(
                 f"{p.name} and {first.name} have different obs keys ({missing})", field=f"data/{p.name}/obs"
             )
-        for key, hw3 in p.image_shapes.items():
-            if key in first.image_shapes and hw3 != first.image_shapes[key]:
-                raise DatasetError(
-                    f"camera frames {key!r} are {hw3} in {p.name} but {first.image_shapes[key]} in {first.name}",
-                    field=f"data/{p.name}/obs/{key}",
-                )
-        if set(p.image_shapes) != set(first.image_shapes):
-            missing = sorted(set(first.image_shapes) ^ set(p.image_shapes))
-            raise DatasetError(
-                f"{p.name} and {first.name} have different camera keys ({missing})",
-                field=f"data/{p.name}/obs",
-            )
+        check_same_cameras(p.name, p.image_shapes, first.name, first.image_shapes)
         if p.action_dim != first.action_dim:
             raise DatasetError(
                 f"{p.name} has {p.action_dim}-dim actions, {first.name} {first.action_dim}-dim",
@@ -423,21 +419,8 @@ def _check_episode(ep: Episode, where: str) -> None:
     t = len(ep)
     if t == 0:
         raise DatasetError(f"{where} is empty", field=f"{where}.actions")
-    for key, frames in ep.images.items():
-        if not is_image_key(key):
-            raise DatasetError(
-                f"{where} images {key!r} is not a camera key (`<camera>_image`)",
-                field=f"{where}.images.{key}",
-            )
-        if key in ep.obs:
-            raise DatasetError(f"{where} has {key!r} in both obs and images", field=f"{where}.obs.{key}")
-        check_frames(frames, t, f"{where}.images.{key}")
+    check_episode_frames(ep.images, ep.obs, t, where)
     for key, arr in ep.obs.items():
-        if is_image_key(key):
-            raise DatasetError(
-                f"{where} obs {key!r} is a camera key: its frames go in Episode.images",
-                field=f"{where}.obs.{key}",
-            )
         if np.asarray(arr).shape[0] != t:
             raise DatasetError(
                 f"{where} obs {key!r} has {np.asarray(arr).shape[0]} steps, actions {t}",
