@@ -191,8 +191,9 @@ def main() -> None:
                 arms[f"{base} {name}"] = (pols[base], "sparse", kinds, once)
     obs = {k: torch.randn(1, 2, d) for k, d in OBS.items()}
     times: dict[str, list[float]] = {k: [] for k in arms}
-    original, native_check = MoELayer._dispatch, MoELayer._native
+    original, native_check = MoELayer._dispatch, MoELayer.__dict__["_native"]  # the staticmethod itself
     never_native = staticmethod(lambda xf: False)  # the naive arm: router in torch, then its dispatch
+    table_of, no_table = MoELayer.inference_table, lambda self, task: None  # (and so, no native table)
     peaks, bws = [], []
     for _ in range(args.rounds):
         peaks.append(matmul_peak(0.3))
@@ -200,6 +201,7 @@ def main() -> None:
         for name, (pol, dispatch, kinds, once) in arms.items():
             MoELayer._dispatch = compute_all_dispatch if dispatch == "all" else original  # type: ignore[method-assign]
             MoELayer._native = never_native if dispatch == "all" else native_check  # type: ignore[method-assign]
+            MoELayer.inference_table = no_table if dispatch == "all" else table_of  # type: ignore[method-assign]
             kernels.ENABLED = set(kinds)
             g = torch.Generator().manual_seed(0)
             call = pol.predict_action if once else functools.partial(predict_stepwise, pol)
@@ -210,6 +212,7 @@ def main() -> None:
             times[name].append((time.perf_counter() - t0) / args.calls)
     MoELayer._dispatch = original  # type: ignore[method-assign]
     MoELayer._native = native_check  # type: ignore[method-assign]
+    MoELayer.inference_table = table_of  # type: ignore[method-assign]
     kernels.ENABLED = native
 
     med = {k: statistics.median(v) for k, v in times.items()}
