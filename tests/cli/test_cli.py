@@ -207,9 +207,16 @@ def test_ctrl_c_offers_to_cancel_the_job(served: Served, learned: Learned) -> No
         line = proc.stdout.readline()
         assert line or proc.poll() is None, proc.stderr.read() if proc.stderr else ""
     job_id = line.split("queued job ", 1)[1].split()[0]
-    time.sleep(1.0)  # following now
+    time.sleep(3.0)  # following now (on a loaded 2-core box the CLI can take a while to get there)
     proc.send_signal(signal.SIGINT)
-    out, err = proc.communicate("y\n", timeout=180)  # a loaded 2-core CI box answers slowly
+    try:
+        out, err = proc.communicate("y\n", timeout=180)
+    except subprocess.TimeoutExpired as timed_out:
+        proc.kill()
+        out, err = proc.communicate()
+        raise AssertionError(
+            f"the CLI did not exit after Ctrl-C and 'y'.\nstdout:\n{out[-3000:]}\nstderr:\n{err[-3000:]}"
+        ) from timed_out
     assert proc.returncode == 130, err
     assert "Cancel the job?" in out and f"cancel requested: job {job_id}" in out
     with Client(served.url) as client:
