@@ -3,8 +3,14 @@ endpoint with the shared error body, so that OpenAPI lists every status a client
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
+from fastapi.responses import Response
+from pydantic import BaseModel
+from sqlalchemy.orm import Session, sessionmaker
+
+from service.db import read_session
 from service.schemas import ErrorBody
 
 ERROR_DESCRIPTIONS = {
@@ -22,3 +28,16 @@ AUTH = (401, 403)
 
 def responses(*codes: int) -> dict[int | str, dict[str, Any]]:
     return {c: {"model": ErrorBody, "description": ERROR_DESCRIPTIONS[c]} for c in codes}
+
+
+def read_model(
+    session_factory: sessionmaker[Session],
+    fn: Callable[[Session], BaseModel],
+    headers: dict[str, str] | None = None,
+) -> Response:
+    """Run `fn`'s queries in a read transaction and send the model as JSON. The model is already
+    validated, so it is serialized once here (FastAPI would dump, re-validate and dump it again);
+    `response_model` on the route still documents it in OpenAPI."""
+    with read_session(session_factory) as s:
+        model = fn(s)
+    return Response(model.model_dump_json(), media_type="application/json", headers=headers)

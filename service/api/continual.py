@@ -5,8 +5,9 @@ from __future__ import annotations
 from typing import Any
 
 from fastapi import APIRouter
+from fastapi.responses import Response
 
-from service.api import responses
+from service.api import read_model, responses
 from service.dashboard import library
 from service.dashboard import schemas as m
 from service.db import read_session
@@ -39,11 +40,11 @@ def task_record(registry: Registry, task: str) -> dict[str, Any]:
     response_model=m.ContinualView,
     responses=responses(503),
 )
-def get_continual(registry: RegistryDep) -> m.ContinualView:
+def get_continual(registry: RegistryDep) -> Response:
     """Rows: the registry after each stage, in order; columns: tasks, in the order first learned;
     cell: the success of the task's version at that point (an evaluation of it). `curves`: each
     stage's success against training step (learn jobs with `eval_every`). `metrics`: per task, in
     the order of the stages that trained them, LIBERO's FWT, NBT and AUC, and their means. `nbt` is
     against the registered version's own success after its stage, `nbt_libero` against the max over
     the curve. Unmeasured values are null, never 0."""
-    return continual_view(registry)
+    return read_model(registry.session_factory, library.continual)

@@ -16,7 +16,7 @@ from fastapi.responses import FileResponse, HTMLResponse, Response
 from pydantic import BaseModel
 from sqlalchemy.orm import Session
 
-from service.api import responses
+from service.api import read_model, responses
 from service.dashboard import jobs as jobs_data
 from service.dashboard import library, pages, queries
 from service.dashboard import schemas as m
@@ -63,12 +63,7 @@ def html_errors(*codes: int) -> dict[int | str, dict[str, Any]]:
 
 
 def _read(registry: Registry, fn: Callable[[Session], BaseModel]) -> Response:
-    """Run one view's queries in a read transaction and send the model as JSON. The model is already
-    validated, so it is serialized once here (FastAPI would dump, re-validate and dump it again);
-    `response_model` on each route still documents it in OpenAPI."""
-    with read_session(registry.session_factory) as s:
-        model = fn(s)
-    return Response(model.model_dump_json(), media_type="application/json", headers=NO_CACHE)
+    return read_model(registry.session_factory, fn, NO_CACHE)
 
 
 # -- JSON ------------------------------------------------------------------------------------------

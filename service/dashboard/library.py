@@ -75,7 +75,9 @@ def continual(s: Session) -> m.ContinualView:
             cells.append(cell)
         rows.append(m.MatrixRow(index=x.index, stage=x.ref(), tasks=sorted(x.tasks), cells=cells))
     curves = _curves(s, st)
-    return m.ContinualView(tasks=columns, rows=rows, curves=curves, metrics=_metrics(st, rows, curves))
+    return m.ContinualView(
+        tasks=columns, rows=rows, curves=curves, metrics=_metrics(st, columns, rows, curves)
+    )
 
 
 def _curves(s: Session, st: list[StageInfo]) -> list[m.StageCurve]:
@@ -109,7 +111,9 @@ def _curves(s: Session, st: list[StageInfo]) -> list[m.StageCurve]:
     return out
 
 
-def _metrics(st: list[StageInfo], rows: list[m.MatrixRow], curves: list[m.StageCurve]) -> m.MetricsView:
+def _metrics(
+    st: list[StageInfo], columns: list[str], rows: list[m.MatrixRow], curves: list[m.StageCurve]
+) -> m.MetricsView:
     """LIBERO's FWT, NBT and AUC (sdp.continual_metrics) for the tasks in the order of the stages that
     trained their current versions: the curve of that stage, the matrix cell right after it (`own`)
     and the cells of every later stage."""
@@ -121,10 +125,11 @@ def _metrics(st: list[StageInfo], rows: list[m.MatrixRow], curves: list[m.StageC
     curve_of = {(c.task, c.stage_index): c for c in curves}
     series: list[TaskSeries] = []
     stage_of: dict[str, int] = {}
+    col = {t: j for j, t in enumerate(columns)}
     for task in order:
         i = last[task]
-        cell = {c.task: c for c in rows[i].cells}[task]
-        later = [next(c for c in r.cells if c.task == task).success_rate for r in rows[i + 1 :]]
+        cell = rows[i].cells[col[task]]  # every row has a cell per column, in column order
+        later = [r.cells[col[task]].success_rate for r in rows[i + 1 :]]
         c = curve_of.get((task, st[i].index))
         series.append(
             TaskSeries(
