@@ -41,7 +41,7 @@ pytest: $(STAMP)
 
 test: $(STAMP) system-deps lint typecheck pytest  ## set up .venv and run lint, mypy and the whole test suite
 
-demo: $(STAMP)  ## the end-to-end demo: demos, sdp serve, lift -> can -> stack; leaves the server running
+demo: $(STAMP)  ## the end-to-end demo: demos, sdp serve, lift -> can -> bread; leaves the server running
 	$(BIN)/python scripts/demo.py --data-dir $(DATA_DIR)
 
 demo-stop: $(STAMP)  ## stop the server that `make demo` left running

@@ -1,10 +1,12 @@
 """The end-to-end demo (`make demo`): continual learning and router-only transfer, through the service.
 
-1. Scripted demonstrations for lift, can and stack (`sdp demos generate`; skipped when the file is
+1. Scripted demonstrations for lift, can and bread (`sdp demos generate`; skipped when the file is
    already there).
 2. `sdp serve` in the background, its logs and PID in the data dir (reused if already running).
-3. lift (base stage), then can (continual: new experts, old tasks frozen), then stack (transfer:
-   only a new router over the existing experts). After each stage every task learned so far is
+3. lift (base stage), then can (continual: new experts, old tasks frozen), then bread (transfer:
+   only a new router, obs encoder and norm adapters over the existing experts; bread is can's
+   sibling, the kind of target the library covers: stack needs a placing skill it lacks, see
+   docs/transfer_study.md). After each stage every task learned so far is
    evaluated in simulation, which fills the continual success matrix.
 4. The matrix and the parameter table (total, active, trainable per task), then the dashboard URL.
 
@@ -38,7 +40,7 @@ from sdp.client import Client, ClientError
 from service.cli.remote import check_finished, console, follow_job
 
 # (task, learn mode): lift on an empty registry is a base stage
-STAGES = [("lift", "auto"), ("can", "continual"), ("stack", "transfer")]
+STAGES = [("lift", "auto"), ("can", "continual"), ("bread", "transfer")]
 STAGE_KIND = {"auto": "base", "continual": "continual", "transfer": "transfer"}
 # Sized for under 25 minutes on a 2-core CPU. Measured: 50 demos with lift 800 / can 1500 steps gave
 # lift 80% and can 10% (10.6 min); the tables' runs (150 demos) reached lift 100% after 2000 steps
@@ -46,7 +48,7 @@ STAGE_KIND = {"auto": "base", "continual": "continual", "transfer": "transfer"}
 # Every stage records its success curve at 3 points (step 0, half-way, the end; `curve_episodes` each).
 FULL = {
     "demos": 100,
-    "steps": {"lift": 1000, "can": 2000, "stack": 1500},
+    "steps": {"lift": 1000, "can": 2000, "bread": 2000},
     "episodes": 20,
     "max_steps": None,
     "curve_episodes": 10,
@@ -62,7 +64,7 @@ QUICK_ENV = {
 
 def parse_args() -> argparse.Namespace:
     p = argparse.ArgumentParser(
-        description="End-to-end demo: demos, sdp serve, lift (base) -> can (continual) -> stack "
+        description="End-to-end demo: demos, sdp serve, lift (base) -> can (continual) -> bread "
         "(router-only transfer), with an evaluation after each stage.",
         epilog="Stop the server it leaves running with: python scripts/demo.py --stop",
     )
@@ -79,7 +81,7 @@ def parse_args() -> argparse.Namespace:
     p.add_argument(
         "--steps",
         type=int,
-        help="Training steps of every stage (default: lift 1000, can 2000, stack 1500; quick: 20).",
+        help="Training steps of every stage (default: lift 1000, can 2000, bread 2000; quick: 20).",
     )
     p.add_argument("--episodes", type=int, help="Evaluation episodes per task (default: 20; quick: 2).")
     return p.parse_args()
