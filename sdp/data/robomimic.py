@@ -73,6 +73,10 @@ def write_demos(
         data = f.create_group("data")
         data.attrs["total"] = int(demos.n_samples)
         data.attrs["env_args"] = json.dumps(demos.env_args)
+        if demos.action_names is not None:
+            data.attrs["action_names"] = json.dumps(_action_names(demos.action_names, demos.action_dim))
+        if demos.lerobot is not None:
+            data.attrs["lerobot"] = json.dumps(demos.lerobot)
         for name, ep in zip(names, demos.episodes, strict=True):
             g = data.create_group(name)
             g.attrs["num_samples"] = len(ep)
@@ -150,10 +154,20 @@ def read_demos(
             budget.count(data, "total", "data.attrs/total")
         plans = [_plan_episode(data, n, wanted, action_dim, budget, images) for n in names]
         _check_alike(plans)
-        env_args = _env_args(data, budget)
+        env_args = _json_attr(data, "env_args", dict, budget) or {}
+        names = _json_attr(data, "action_names", list, budget)
+        action_names = None if names is None else _action_names(names, plans[0].action_dim)
+        lerobot = _json_attr(data, "lerobot", dict, budget)
         masks = _masks(f, budget)
         episodes = [_load(p) for p in plans]
-    return DemoSet(episodes=episodes, env_args=env_args, masks=masks, image_shapes=plans[0].image_shapes)
+    return DemoSet(
+        episodes=episodes,
+        env_args=env_args,
+        masks=masks,
+        image_shapes=plans[0].image_shapes,
+        action_names=action_names,
+        lerobot=lerobot,
+    )
 
 
 def demo_names(data: h5py.Group) -> list[str]:
@@ -387,21 +401,32 @@ def _masks(f: h5py.File, budget: Budget) -> dict[str, list[str]]:
     return {key: budget.strings(dataset(f["mask"], key, f"mask/{key}"), f"mask/{key}") for key in f["mask"]}
 
 
-def _env_args(data: h5py.Group, budget: Budget) -> dict[str, Any]:
-    if "env_args" not in data.attrs:
-        return {}
-    raw = budget.attr(data, "env_args", "data.attrs/env_args")
+def _json_attr(data: h5py.Group, name: str, kind: type, budget: Budget) -> Any:
+    """data.attrs[name] parsed as JSON of type `kind` (dict or list), or None when absent."""
+    if name not in data.attrs:
+        return None
+    where = f"data.attrs/{name}"
+    raw = budget.attr(data, name, where)
     if isinstance(raw, bytes):
         raw = raw.decode("utf-8", "replace")
     try:
         out = json.loads(str(raw))
     except (json.JSONDecodeError, RecursionError) as exc:
-        raise DatasetError(
-            f"data.attrs['env_args'] is not valid JSON: {exc}", field="data.attrs/env_args"
-        ) from exc
-    if not isinstance(out, dict):
-        raise DatasetError("data.attrs['env_args'] must be a JSON object", field="data.attrs/env_args")
+        raise DatasetError(f"data.attrs['{name}'] is not valid JSON: {exc}", field=where) from exc
+    if not isinstance(out, kind):
+        what = "a JSON object" if kind is dict else "a JSON list"
+        raise DatasetError(f"data.attrs['{name}'] must be {what}", field=where)
     return out
+
+
+def _action_names(names: list[Any], action_dim: int) -> list[str]:
+    """One string per action dimension, or DatasetError naming data.attrs/action_names."""
+    if not all(isinstance(n, str) for n in names) or len(names) != action_dim:
+        raise DatasetError(
+            f"action_names must be {action_dim} strings, one per action dimension, got {names!r:.200}",
+            field="data.attrs/action_names",
+        )
+    return list(names)
 
 
 def _as_2d(arr: Any, dtype: Any) -> np.ndarray:

@@ -79,6 +79,11 @@ class DemoSet:
     # camera key -> (H, W, 3) of its frames in the file, whether or not they were read; filled from
     # the episodes' images when not given
     image_shapes: dict[str, tuple[int, int, int]] = field(default_factory=dict)
+    # one name per action dimension (LeRobot's features.action.names), data.attrs["action_names"]
+    action_names: list[str] | None = None
+    # an imported LeRobotDataset's metadata (sdp.data.lerobot.meta.lerobot_attrs), data.attrs["lerobot"]:
+    # fps, codebase_version, robot_type, features (internal key -> LeRobot feature name), tasks
+    lerobot: dict[str, Any] | None = None
 
     def __post_init__(self) -> None:
         if not self.image_shapes and self.episodes:

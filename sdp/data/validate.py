@@ -3,7 +3,7 @@
     python -m sdp.data.validate FILE [--max-bytes N] [--memory-bytes M]
 
 Prints one JSON line: the file's summary ({"n_demos", "n_samples", "obs_dims", "image_shapes",
-"action_dim", "env_args"}, exit 0), or {"error", "field"} (exit 2) for a malformed file. With --memory-bytes the
+"action_dim", "env_args", "action_names"}, exit 0), or {"error", "field"} (exit 2) for a malformed file. With --memory-bytes the
 process limits its own address space first (RLIMIT_AS), so that a file that needs more memory to
 read fails here, with a MemoryError reported as {"error", "field": "file", "memory": true} (exit 3),
 and never in the process that asked. `validate_file` is the caller's side.
@@ -35,10 +35,12 @@ def summary(path: str, max_bytes: int | None) -> dict[str, Any]:
         "image_shapes": {k: list(v) for k, v in demos.image_shapes.items()},
         "action_dim": demos.action_dim,
         "env_args": demos.env_args,
+        "action_names": demos.action_names,
     }
 
 
-def _limit_memory(n_bytes: int) -> None:
+def limit_memory(n_bytes: int) -> None:
+    """Limit this process's address space (RLIMIT_AS): past it, allocations raise MemoryError."""
     import resource
 
     resource.setrlimit(resource.RLIMIT_AS, (n_bytes, n_bytes))
@@ -51,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--memory-bytes", type=int, default=None)
     args = ap.parse_args(argv)
     if args.memory_bytes:
-        _limit_memory(args.memory_bytes)
+        limit_memory(args.memory_bytes)
     try:
         out, code = summary(args.file, args.max_bytes), 0
     except DatasetError as e:
@@ -78,11 +80,17 @@ def validate_file(
         cmd += ["--max-bytes", str(max_bytes)]
     if memory_bytes is not None:
         cmd += ["--memory-bytes", str(memory_bytes)]
+    return run_child(cmd, timeout_s, "validating the file")
+
+
+def run_child(cmd: list[str], timeout_s: float, doing: str) -> dict[str, Any]:
+    """Run a child that prints one JSON line (its result, or {"error", "field"}): the result, or
+    DatasetError naming the field. A child that dies or runs past `timeout_s` is one on `file`."""
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     try:
         done = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, env=env, check=False)
     except subprocess.TimeoutExpired:
-        raise DatasetError(f"validating the file took longer than {timeout_s:.0f} s", field="file") from None
+        raise DatasetError(f"{doing} took longer than {timeout_s:.0f} s", field="file") from None
     lines = done.stdout.strip().splitlines()
     try:
         out = json.loads(lines[-1]) if lines else None
@@ -93,7 +101,7 @@ def validate_file(
     if isinstance(out, dict) and "error" in out:
         raise DatasetError(str(out["error"]), field=out.get("field"))
     raise DatasetError(
-        f"the file could not be validated (the validator exited with {done.returncode}: "
+        f"{doing} failed (the child process exited with {done.returncode}: "
         f"{(done.stderr.strip().splitlines() or ['no output'])[-1][:200]})",
         field="file",
     )
