@@ -98,8 +98,8 @@ def _unzip(path: Path, dest: Path, bound: _Bound) -> None:
         infos = z.infolist()
         for info in infos:
             _safe_name(info.filename)
-            mode = info.external_attr >> 16
-            if mode and not (stat.S_ISREG(mode) or stat.S_ISDIR(mode)):
+            kind = stat.S_IFMT(info.external_attr >> 16)  # 0 when the archiver wrote no file type
+            if kind not in (0, stat.S_IFREG, stat.S_IFDIR):
                 raise DatasetError(
                     f"the archive member {info.filename!r} is a link or special file", field="file"
                 )
