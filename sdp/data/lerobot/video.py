@@ -23,7 +23,7 @@ from sdp.data.lerobot.episodes import VideoSpan
 from sdp.data.types import DatasetError
 
 CODECS = {"av1": "libsvtav1", "h264": "libx264"}  # --video-codec -> PyAV encoder
-DEFAULT_CRF = 30  # LeRobot's own default for libsvtav1
+DEFAULT_CRF = {"av1": 30, "h264": 23}  # LeRobot's own default for libsvtav1; x264's default
 GOP = 2  # a key frame every 2 frames, as LeRobot encodes: cheap random access
 AV_ERRORS = (av.FFmpegError, OSError, ValueError, IndexError, EOFError, TypeError)
 
@@ -101,7 +101,7 @@ class VideoWriter:
     """One mp4 file of many episodes' frames, back to back at `fps` (a v3.0 video file)."""
 
     def __init__(
-        self, path: Path, fps: float, height: int, width: int, codec: str = "av1", crf: int = DEFAULT_CRF
+        self, path: Path, fps: float, height: int, width: int, codec: str = "av1", crf: int | None = None
     ):
         if codec not in CODECS:
             raise ValueError(f"codec must be one of {sorted(CODECS)}, got {codec!r}")
@@ -111,7 +111,7 @@ class VideoWriter:
         self.container = av.open(os.fspath(path), "w", format="mp4")
         self.stream = self.container.add_stream(CODECS[codec], rate=self.rate)
         self.stream.width, self.stream.height, self.stream.pix_fmt = width, height, "yuv420p"
-        self.stream.options = {"crf": str(crf), "g": str(GOP)}
+        self.stream.options = {"crf": str(DEFAULT_CRF[codec] if crf is None else crf), "g": str(GOP)}
         self.n = 0
         self.bytes = 0
 

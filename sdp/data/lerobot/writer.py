@@ -32,7 +32,7 @@ import pyarrow.parquet as pq
 
 from sdp.data.lerobot import stats as st
 from sdp.data.lerobot.meta import ACTIONS, CAMERA_PREFIXES, DONES, REWARDS, V3
-from sdp.data.lerobot.video import DEFAULT_CRF, VideoWriter, encode_png
+from sdp.data.lerobot.video import VideoWriter, encode_png
 from sdp.data.types import IMAGE_SUFFIX, DatasetError, DemoSet, Episode
 
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
@@ -69,15 +69,15 @@ def write_lerobot(
     fps: float | None = None,
     images: bool = False,
     codec: str = "av1",
-    crf: int = DEFAULT_CRF,
+    crf: int | None = None,
     robot_type: str | None = None,
     overwrite: bool = False,
     progress: Progress | None = None,
 ) -> Path:
     """Write `demos` to the folder `out` as LeRobotDataset v3.0. `fps`: default the source's
     (DemoSet.lerobot), else the env's control_freq, else 20. `images`: cameras as PNG in the parquet
-    (exact) instead of video (`codec` av1 or h264 at `crf`). `out` must not exist, or be empty,
-    unless `overwrite`."""
+    (exact) instead of video (`codec` av1 or h264 at `crf`: default 30 for av1, as LeRobot, and 23
+    for h264). `out` must not exist, or be empty, unless `overwrite`."""
     out = Path(out)
     if not demos.episodes:
         raise DatasetError("no episodes to write", field="data")
@@ -218,7 +218,9 @@ def _features(demos: DemoSet, names: dict[str, str], fps: float, images: bool, c
 class _Writer:
     """Frames into data files and video files, rolling to the next file past the size limits."""
 
-    def __init__(self, out: Path, fps: float, names: dict[str, str], images: bool, codec: str, crf: int):
+    def __init__(
+        self, out: Path, fps: float, names: dict[str, str], images: bool, codec: str, crf: int | None
+    ):
         self.out, self.fps, self.names, self.images, self.codec, self.crf = (
             out,
             fps,
