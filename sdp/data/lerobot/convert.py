@@ -59,7 +59,7 @@ def import_to_hdf5(
         work = Path(tempfile.mkdtemp(prefix="lerobot-", dir=Path(out).parent))
         try:
             root = extract(src, work, max_bytes if max_bytes is not None else 1 << 62)
-            name = root.name if root != work else None  # the folder in the archive, if any
+            name = root.name if root != work else ""  # the folder in the archive (not the temp dir's)
             demos = read_lerobot(
                 root, episodes, key_map, max_bytes=max_bytes, progress=progress, source_name=name
             )

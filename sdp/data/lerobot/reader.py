@@ -61,7 +61,7 @@ def read_lerobot(
     name: key} over the defaults of sdp.data.lerobot.meta. The result has no env_args (no simulator;
     a dataset this project exported keeps its own), `action_names` from features.action.names, and
     `lerobot` (see `lerobot_attrs`; `source_name` names the source there, default the repo id or
-    the folder's name)."""
+    the folder's name; "" for none)."""
     root = resolve_root(source)
     info = read_info(root)
     plan = key_plan(info, key_map)
@@ -89,7 +89,7 @@ def read_lerobot(
         episodes=out,
         env_args=env_args if isinstance(env_args, dict) else {},
         action_names=names,
-        lerobot=lerobot_attrs(info, plan, refs, source_name or _source_name(source)),
+        lerobot=lerobot_attrs(info, plan, refs, _source_name(source) if source_name is None else source_name),
     )
 
 
@@ -120,7 +120,7 @@ def lerobot_attrs(
         "tasks": tasks,
         "episode_index": [r.index for r in refs],
         "episode_tasks": [r.tasks for r in refs],
-        "source": source,
+        "source": source or None,
     }
 
 
