@@ -17,7 +17,7 @@ app = typer.Typer(
 
 def _register() -> None:
     # Imported here so that `sdp --help` stays fast and each module stays independent.
-    from service.cli import client_cmds, db, demos, serve, task_cmds, worker  # noqa: F401
+    from service.cli import client_cmds, datasets, db, demos, serve, task_cmds, worker  # noqa: F401
 
 
 def main() -> None:
