@@ -53,9 +53,11 @@ def lerobot_names(demos: DemoSet) -> dict[str, str]:
         out[key] = known.get(key) or (key if key.startswith("observation.") else f"observation.{key}")
     for key in ep.images:
         out[key] = known.get(key) or CAMERA_PREFIXES[0] + key[: -len(IMAGE_SUFFIX)]
-    if ep.rewards is not None:
+    # rewards and dones, unless the dataset came from a LeRobotDataset without them (the HDF5 then
+    # holds zeros that the source never had)
+    if ep.rewards is not None and (not known or REWARDS in known):
         out[REWARDS] = known.get(REWARDS, "next.reward")
-    if ep.dones is not None:
+    if ep.dones is not None and (not known or DONES in known):
         out[DONES] = known.get(DONES, "next.done")
     if len(set(out.values())) != len(out):
         raise DatasetError(f"two keys map to one LeRobot feature name: {out}", field="keys")

@@ -140,6 +140,8 @@ def test_a_lerobot_import_exports_under_its_own_names(tmp_path):
     info = json.loads((out / "meta/info.json").read_text())
     assert info["fps"] == 10.0 and info["robot_type"] == "so101"
     assert set(info["features"]) >= {"observation.state", "action", CAM}
+    assert "next.reward" not in info["features"]  # the source had no rewards or dones
+    assert "next.done" not in info["features"]
     assert info["features"]["action"]["names"] == ACTION_NAMES
     assert info["features"]["observation.state"]["names"] == ["j0", "j1", "j2", "j3"]
     tasks = pq.read_table(out / "meta/tasks.parquet")["task"].to_pylist()
