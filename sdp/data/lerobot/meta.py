@@ -86,7 +86,6 @@ class Info:
     video_path: str | None
     chunks_size: int
     robot_type: str | None
-    total_episodes: int
     raw: dict[str, Any]  # the whole info.json
 
     @property
@@ -138,7 +137,6 @@ def read_info(root: Path) -> Info:
         raise DatasetError(
             f"chunks_size must be a positive integer, got {chunks!r}", field=_where("chunks_size")
         )
-    total = raw.get("total_episodes", 0)
     robot = raw.get("robot_type")
     return Info(
         root=root,
@@ -149,7 +147,6 @@ def read_info(root: Path) -> Info:
         video_path=video_path if isinstance(video_path, str) else None,
         chunks_size=chunks,
         robot_type=robot if isinstance(robot, str) else None,
-        total_episodes=total if isinstance(total, int) and not isinstance(total, bool) else 0,
         raw=raw,
     )
 
@@ -236,6 +233,9 @@ def key_plan(info: Info, key_map: dict[str, str] | None = None) -> dict[str, str
         if feat.is_camera != key.endswith(IMAGE_SUFFIX) and key not in (ACTIONS, REWARDS, DONES):
             what = "a camera, so its key must end in _image" if feat.is_camera else "not a camera"
             raise DatasetError(f"feature {name!r} is {what} (mapped to {key!r})", field=f"keys.{name}")
+        if "/" in key or (feat.is_camera and "." in key):  # an HDF5 path separator; a camera module name
+            bad = "'/'" if "/" in key else "'.' (a camera key)"
+            raise DatasetError(f"key {key!r} may not contain {bad}", field=f"keys.{name}")
         if not feat.is_camera and not feat.is_numeric:
             raise DatasetError(
                 f"feature {name!r} has dtype {feat.dtype!r}: only numbers, images and videos can be read",

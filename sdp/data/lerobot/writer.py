@@ -108,7 +108,7 @@ def write_lerobot(
         "chunks_size": CHUNKS_SIZE,
         "data_files_size_in_mb": DATA_FILE_MB,
         "video_files_size_in_mb": VIDEO_FILE_MB,
-        "fps": fps,
+        "fps": int(fps) if fps.is_integer() else fps,  # LeRobot writes an int
         "splits": {"train": f"0:{len(demos.episodes)}"},
         "data_path": DATA_PATH,
         "video_path": VIDEO_PATH if (demos.episodes[0].images and not images) else None,

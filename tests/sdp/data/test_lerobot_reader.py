@@ -88,7 +88,8 @@ def test_a_key_mapping_renames_and_drops_features(tmp_path):
     state_only = read_lerobot(root, key_map={CAM: ""})
     assert state_only.image_shapes == {} and state_only.obs_dims == {STATE: 4}
     for bad, field in (({"observation.nope": "x"}, "keys.observation.nope"), ({CAM: "front"}, f"keys.{CAM}"),
-                       ({STATE: "x", ACTION: "x"}, f"keys.{ACTION}")):  # fmt: skip
+                       ({STATE: "x", ACTION: "x"}, f"keys.{ACTION}"),
+                       ({STATE: "a/b"}, f"keys.{STATE}"), ({CAM: "top.cam_image"}, f"keys.{CAM}")):  # fmt: skip
         with pytest.raises(DatasetError) as e:
             read_lerobot(root, key_map=bad)
         assert e.value.field == field
