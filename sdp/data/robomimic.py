@@ -35,6 +35,7 @@ import h5py
 import numpy as np
 
 from sdp.data.hdf5_guard import Budget, check_tree, dataset, read_numeric, shape_of
+from sdp.data.hdf5_json import check_action_names, json_attr
 from sdp.data.images import (
     ImageMode,
     check_episode_frames,
@@ -74,7 +75,7 @@ def write_demos(
         data.attrs["total"] = int(demos.n_samples)
         data.attrs["env_args"] = json.dumps(demos.env_args)
         if demos.action_names is not None:
-            data.attrs["action_names"] = json.dumps(_action_names(demos.action_names, demos.action_dim))
+            data.attrs["action_names"] = json.dumps(check_action_names(demos.action_names, demos.action_dim))
         if demos.lerobot is not None:
             data.attrs["lerobot"] = json.dumps(demos.lerobot)
         for name, ep in zip(names, demos.episodes, strict=True):
@@ -154,10 +155,10 @@ def read_demos(
             budget.count(data, "total", "data.attrs/total")
         plans = [_plan_episode(data, n, wanted, action_dim, budget, images) for n in names]
         _check_alike(plans)
-        env_args = _json_attr(data, "env_args", dict, budget) or {}
-        names = _json_attr(data, "action_names", list, budget)
-        action_names = None if names is None else _action_names(names, plans[0].action_dim)
-        lerobot = _json_attr(data, "lerobot", dict, budget)
+        env_args = json_attr(data, "env_args", dict, budget) or {}
+        names = json_attr(data, "action_names", list, budget)
+        action_names = None if names is None else check_action_names(names, plans[0].action_dim)
+        lerobot = json_attr(data, "lerobot", dict, budget)
         masks = _masks(f, budget)
         episodes = [_load(p) for p in plans]
     return DemoSet(
@@ -399,34 +400,6 @@ def _masks(f: h5py.File, budget: Budget) -> dict[str, list[str]]:
     if "mask" not in f or not isinstance(f["mask"], h5py.Group):
         return {}
     return {key: budget.strings(dataset(f["mask"], key, f"mask/{key}"), f"mask/{key}") for key in f["mask"]}
-
-
-def _json_attr(data: h5py.Group, name: str, kind: type, budget: Budget) -> Any:
-    """data.attrs[name] parsed as JSON of type `kind` (dict or list), or None when absent."""
-    if name not in data.attrs:
-        return None
-    where = f"data.attrs/{name}"
-    raw = budget.attr(data, name, where)
-    if isinstance(raw, bytes):
-        raw = raw.decode("utf-8", "replace")
-    try:
-        out = json.loads(str(raw))
-    except (json.JSONDecodeError, RecursionError) as exc:
-        raise DatasetError(f"data.attrs['{name}'] is not valid JSON: {exc}", field=where) from exc
-    if not isinstance(out, kind):
-        what = "a JSON object" if kind is dict else "a JSON list"
-        raise DatasetError(f"data.attrs['{name}'] must be {what}", field=where)
-    return out
-
-
-def _action_names(names: list[Any], action_dim: int) -> list[str]:
-    """One string per action dimension, or DatasetError naming data.attrs/action_names."""
-    if not all(isinstance(n, str) for n in names) or len(names) != action_dim:
-        raise DatasetError(
-            f"action_names must be {action_dim} strings, one per action dimension, got {names!r:.200}",
-            field="data.attrs/action_names",
-        )
-    return list(names)
 
 
 def _as_2d(arr: Any, dtype: Any) -> np.ndarray:
