@@ -233,8 +233,12 @@ def _episode(info: Info, ref: EpisodeRef, plan: dict[str, str], files: _DataFile
             field=f"{rel}:frame_index",
         )
     ts = rows["timestamp"].to_numpy().astype(np.float64)
-    if not np.isfinite(ts).all() or (np.diff(ts) <= 0).any():
-        bad = int(np.flatnonzero(~(np.diff(ts) > 0))[0]) + 1 if t > 1 else 0
+    if not np.isfinite(ts).all():
+        raise DatasetError(
+            f"episode {ref.index}: timestamps must be finite seconds", field=f"{rel}:timestamp"
+        )
+    if (np.diff(ts) <= 0).any():
+        bad = int(np.flatnonzero(np.diff(ts) <= 0)[0]) + 1
         raise DatasetError(
             f"episode {ref.index}: timestamps must increase, row {bad} has {ts[bad]:g} after {ts[bad - 1]:g}",
             field=f"{rel}:timestamp",
