@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -255,7 +256,7 @@ def _episode(info: Info, ref: EpisodeRef, plan: dict[str, str], files: _DataFile
                 ref.videos[name],
                 t,
                 info.fps,
-                lambda s, n=name: files.budget.charge(ref.videos[n].path, s, 1),
+                partial(files.budget.charge, ref.videos[name].path, itemsize=1),
             )
             _check_hw(feat, frames, ref.videos[name].path)
             images[key] = frames

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import av
 import numpy as np
+from av.video.stream import VideoStream
 
 from sdp.data.lerobot.episodes import VideoSpan
 from sdp.data.types import DatasetError
@@ -80,7 +81,7 @@ def decode_span(
 def decode_image(data: bytes, where: str) -> np.ndarray:
     """One PNG or JPEG image stored in the parquet, as (H, W, 3) uint8 RGB."""
     try:
-        with av.open(io.BytesIO(data)) as container:
+        with av.open(io.BytesIO(data), "r") as container:
             frame = next(container.decode(video=0))
             return frame.to_ndarray(format="rgb24")
     except (StopIteration, *AV_ERRORS) as exc:
@@ -109,7 +110,9 @@ class VideoWriter:
         path.parent.mkdir(parents=True, exist_ok=True)
         self.rate = Fraction(fps).limit_denominator(1001)
         self.container = av.open(os.fspath(path), "w", format="mp4")
-        self.stream = self.container.add_stream(CODECS[codec], rate=self.rate)
+        stream = self.container.add_stream(CODECS[codec], rate=self.rate)
+        assert isinstance(stream, VideoStream)
+        self.stream = stream
         self.stream.width, self.stream.height, self.stream.pix_fmt = width, height, "yuv420p"
         self.stream.options = {"crf": str(DEFAULT_CRF[codec] if crf is None else crf), "g": str(GOP)}
         self.n = 0

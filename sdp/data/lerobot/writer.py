@@ -257,7 +257,9 @@ class _Writer:
                 else:
                     row.update(self._video(name, frames))
                 continue
-            values = {ACTIONS: ep.actions, REWARDS: ep.rewards, DONES: ep.dones}.get(key, ep.obs.get(key))
+            given = {ACTIONS: ep.actions, REWARDS: ep.rewards, DONES: ep.dones}
+            values = given[key] if key in given else ep.obs[key]
+            assert values is not None  # lerobot_names lists only the keys the episodes have
             if key == DONES:
                 cols[name] = pa.array(np.asarray(values).reshape(t).astype(bool))
             elif key == REWARDS:
@@ -274,9 +276,9 @@ class _Writer:
             "index": np.arange(self.index, self.index + t, dtype=np.int64),
             "task_index": np.full(t, task_index, np.int64),
         }
-        for name, values in book.items():
-            cols[name] = pa.array(values)
-            ep_stats[name] = st.numeric_stats(values.reshape(t, 1))
+        for name, column in book.items():
+            cols[name] = pa.array(column)
+            ep_stats[name] = st.numeric_stats(column.reshape(t, 1))
         table = pa.table(cols)
         if self.rows and self.row_bytes + table.nbytes > DATA_FILE_MB << 20:
             self._flush()
