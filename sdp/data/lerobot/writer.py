@@ -269,7 +269,7 @@ class _Writer:
                 cols[name] = pa.FixedSizeListArray.from_arrays(pa.array(v.reshape(-1)), v.shape[1])
             ep_stats[name] = st.numeric_stats(np.asarray(values, np.float32).reshape(t, -1))
         ts = (np.arange(t) / self.fps).astype(np.float32)
-        book = {
+        book: dict[str, np.ndarray] = {
             "timestamp": ts,
             "frame_index": np.arange(t, dtype=np.int64),
             "episode_index": np.full(t, i, np.int64),
