@@ -71,7 +71,7 @@ class TCDDenoiser(Denoiser):
         record: RoutingRecord | None = None,
     ) -> Tensor:
         B = sample.shape[0]
-        x = self.drop(self.input_emb(sample) + self.pos_emb)  # (B, H, d)
+        x = self.drop(self.action_in(sample, task) + self.pos_emb)  # (B, H, d)
         t_tok = self.time_emb(timestep).unsqueeze(1).to(x.dtype)  # (B, 1, d)
         task_tok = self.task_emb[task].expand(B, 1, -1).to(x.dtype)  # (B, 1, d)
         o_tok = self.obs_encoders[task](obs)  # (B, To, d)
@@ -79,7 +79,7 @@ class TCDDenoiser(Denoiser):
         mem = self.cond_encoder(self.drop(mem))
         for block in self.blocks:
             x = block(x, mem, task, self.self_mask, self.mem_mask, None, None)
-        return self.head(self.ln_f(x))
+        return self.action_out(self.ln_f(x), task)
 
 
 class TCDPolicy(SparseDiffusionPolicy):

@@ -30,7 +30,15 @@ DEFAULT_TIMEOUT_S = 60.0  # per request; an upload of a large dataset gets `uplo
 TERMINAL_STATUSES = ("succeeded", "failed", "cancelled")
 _SHA256 = re.compile(r"^[0-9a-f]{64}$")
 
-__all__ = ["DEFAULT_URL", "APIError", "Client", "ClientError", "ServiceUnreachable", "TERMINAL_STATUSES"]
+__all__ = [
+    "DEFAULT_URL",
+    "APIError",
+    "Client",
+    "ClientError",
+    "ServiceUnreachable",
+    "TERMINAL_STATUSES",
+    "wire_obs",
+]
 
 
 class ClientError(Exception):
@@ -229,12 +237,17 @@ class Client:
     def act(self, task: str, obs_history: Mapping[str, Any], seed: int | None = None) -> np.ndarray:
         """An action chunk (Ta, Da) float32 for the last To observations of each key, oldest first
         ((To, D) arrays, or single frames (D,)). Keys the task does not use are ignored, so a robot
-        may send its whole observation dict. The same seed and version give the same actions."""
+        may send its whole observation dict. The same seed and version give the same actions.
+
+        A LeRobot robot observation works as it is (`wire_obs`): numpy arrays or torch tensors
+        under `observation.state` and `observation.images.<cam>`, e.g. the frame
+        `lerobot.datasets.utils.build_dataset_frame` makes; Da is the task's `action_dim`, its
+        dimensions named by GET /tasks/{name}'s `action_names`."""
         return np.asarray(self.act_full(task, obs_history, seed)["actions"], dtype=np.float32)
 
     def act_full(self, task: str, obs_history: Mapping[str, Any], seed: int | None = None) -> dict[str, Any]:
         """Like `act`, but returns the whole answer: {"task", "version", "seed", "actions"}."""
-        body: dict[str, Any] = {"obs": {k: np.asarray(v).tolist() for k, v in obs_history.items()}}
+        body: dict[str, Any] = {"obs": wire_obs(obs_history)}
         body["seed"] = None if seed is None else int(seed)
         return self._json("POST", f"/policy/{_seg(task)}/act", json=body)
 
@@ -307,6 +320,50 @@ class Client:
             raise
         tmp.replace(path)
         return path
+
+
+LEROBOT_IMAGE_PREFIX = "observation.images."  # LeRobot's camera features: observation.images.<cam>
+
+
+def wire_obs(obs: Mapping[str, Any]) -> dict[str, Any]:
+    """An observation dict as /act's JSON takes it.
+
+    - Values may be numpy arrays, torch tensors (any device; converted without importing torch),
+      or nested lists. Strings (LeRobot's `task` instruction) are left out.
+    - `observation.state` and other low-dim keys go under their own names, as a task imported from
+      a LeRobotDataset observes them.
+    - A camera `observation.images.<cam>` goes as `<cam>_image`, the task's image key (the
+      importer's names), as uint8 (H, W, 3) frames: a channel-first frame (3, H, W) is transposed,
+      and a float frame in [0, 1] (a LeRobot policy's input) is scaled to 0..255.
+    """
+    out: dict[str, Any] = {}
+    for key, value in obs.items():
+        if isinstance(value, (str, bytes)):
+            continue
+        arr = _numpy(value)
+        if key.startswith(LEROBOT_IMAGE_PREFIX):
+            out[key[len(LEROBOT_IMAGE_PREFIX) :] + "_image"] = _frames(arr).tolist()
+        else:
+            out[key] = arr.tolist()
+    return out
+
+
+def _numpy(value: Any) -> np.ndarray:
+    if hasattr(value, "detach") and hasattr(value, "cpu"):  # a torch tensor, without importing torch
+        value = value.detach().cpu().numpy()
+    return np.asarray(value)
+
+
+def _frames(arr: np.ndarray) -> np.ndarray:
+    """Camera frames (..., H, W, 3) uint8 from (..., H, W, 3) or (..., 3, H, W), uint8 or [0, 1] floats."""
+    if arr.ndim >= 3 and arr.shape[-3] == 3 and arr.shape[-1] != 3:
+        arr = np.moveaxis(arr, -3, -1)
+    if arr.dtype != np.uint8:
+        arr = np.asarray(arr, dtype=np.float64)
+        if arr.size and float(np.nanmax(arr)) <= 1.0:
+            arr = arr * 255.0
+        arr = np.clip(np.rint(np.nan_to_num(arr)), 0, 255).astype(np.uint8)
+    return arr
 
 
 def _seg(value: Any) -> str:

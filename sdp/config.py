@@ -23,10 +23,11 @@ class TaskSpec:
 
     name: str  # registry name, e.g. "lift"; letters, digits, '_' and '-'
     obs_dims: dict[str, int] = field(default_factory=dict)  # obs key -> dim, in the order fed to the encoder
-    action_dim: int = 7  # Panda OSC_POSE: 6 arm deltas + gripper
-    env: str | None = None  # robosuite env name (or short task name), for evaluation
+    action_dim: int = 7  # Panda OSC_POSE: 6 arm deltas + gripper; another dim gets its own projections
+    env: str | None = None  # robosuite env name (or short task name), for evaluation; None: no simulator
     encoder_hidden: int = 0  # obs encoder: 0 = one linear map; h > 0 adds a residual MLP (Do -> h -> d)
     norm_adapters: bool = False  # own scale and shift after each of the trunk's LayerNorms (see denoiser.py)
+    action_names: list[str] | None = None  # one name per action dimension (None: unnamed)
 
     def __post_init__(self) -> None:
         if not TASK_NAME_RE.match(self.name):
@@ -46,6 +47,12 @@ class TaskSpec:
             raise ValueError(f"action_dim must be positive, got {self.action_dim}")
         if self.encoder_hidden < 0:
             raise ValueError(f"encoder_hidden must be >= 0, got {self.encoder_hidden}")
+        if self.action_names is not None:
+            self.action_names = [str(n) for n in self.action_names]
+            if len(self.action_names) != self.action_dim:
+                raise ValueError(
+                    f"action_names has {len(self.action_names)} names, action_dim is {self.action_dim}"
+                )
 
     @property
     def obs_dim(self) -> int:

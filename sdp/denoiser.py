@@ -2,7 +2,9 @@
 
 Action tokens go through causal self-attention; the memory they cross-attend to is
 [diffusion-time token, observation tokens]. Each task has its own observation encoder (the input
-projection), so tasks may observe different things. Everything else here is the shared trunk.
+projection), so tasks may observe different things. A task whose action dimension is not the
+trunk's has its own action projections too (`ActionProjection`), so tasks may act on different
+robots. Everything else here is the shared trunk.
 """
 
 from __future__ import annotations
@@ -18,6 +20,22 @@ from sdp.moe import MoELayer, RoutingRecord
 from sdp.nn import Attention, Linear, SinusoidalPosEmb
 
 
+class ActionProjection(nn.Module):
+    """A task's own action projections: `input` Da -> d in place of the trunk's `input_emb`, and
+    `output` d -> Da in place of its `head`, for a task whose action dimension Da is not the
+    trunk's (another arm: e.g. 6 joint positions beside the Panda's 7-dim OSC actions).
+
+    Tasks of the trunk's dimension keep the shared `input_emb` and `head`: they get no projection
+    of their own, so their parameters, artifacts and actions are what they were before a task of
+    another dimension could exist.
+    """
+
+    def __init__(self, action_dim: int, d: int):
+        super().__init__()
+        self.input = Linear(action_dim, d)
+        self.output = Linear(d, action_dim)
+
+
 class ObsEncoder(Linear):
     """A task's own input modules: a linear map Do -> d, plus (hidden > 0) a residual MLP, plus
     (n_norms > 0) norm adapters.
@@ -31,9 +49,16 @@ class ObsEncoder(Linear):
     steer the action tokens' path (3 * n_layer + 1 norms, 2d numbers each: 3,328 on the default
     model), which routers and the obs encoder alone reach only through cross-attention. Tasks
     without them run the shared norms unchanged, so older tasks stay bit-identical.
+
+    `action` (an ActionProjection, or None for a task of the trunk's action dimension) lives here
+    so that it is saved, loaded, frozen and trained with the task's other own modules: it travels in
+    the task's `obs_encoder` artifact (sdp/artifacts.py), and a task without one saves exactly the
+    tensors it saved before.
     """
 
-    def __init__(self, in_features: int, out_features: int, hidden: int = 0, n_norms: int = 0):
+    def __init__(
+        self, in_features: int, out_features: int, hidden: int = 0, n_norms: int = 0, action_dim: int = 0
+    ):
         super().__init__(in_features, out_features)
         self.mlp: nn.Sequential | None = None
         if hidden > 0:
@@ -42,6 +67,7 @@ class ObsEncoder(Linear):
         self.norms: nn.Parameter | None = None
         if n_norms > 0:
             self.norms = nn.Parameter(torch.zeros(n_norms, 2, out_features))
+        self.action = ActionProjection(action_dim, out_features) if action_dim > 0 else None
 
     def forward(self, x: Tensor) -> Tensor:
         y = super().forward(x)
@@ -154,7 +180,8 @@ class Denoiser(nn.Module):
 
     def add_obs_encoder(self, spec: TaskSpec) -> ObsEncoder:
         n_norms = 3 * self.cfg.n_layer + 1 if spec.norm_adapters else 0
-        enc = ObsEncoder(spec.obs_dim, self.cfg.n_emb, spec.encoder_hidden, n_norms)
+        own_action = spec.action_dim if spec.action_dim != self.cfg.action_dim else 0
+        enc = ObsEncoder(spec.obs_dim, self.cfg.n_emb, spec.encoder_hidden, n_norms, own_action)
         self.obs_encoders[spec.name] = enc
         return enc
 
@@ -165,6 +192,16 @@ class Denoiser(nn.Module):
 
     def task_norms(self, task: str) -> Tensor | None:
         return self.obs_encoders[task].norms
+
+    def action_in(self, sample: Tensor, task: str) -> Tensor:
+        """(B, H, Da) noisy actions -> (B, H, d) tokens: the task's own projection, else the trunk's."""
+        proj = self.obs_encoders[task].action
+        return (self.input_emb if proj is None else proj.input)(sample)
+
+    def action_out(self, x: Tensor, task: str) -> Tensor:
+        """(B, H, d) final tokens -> (B, H, Da) predicted noise: the task's own head, else the trunk's."""
+        proj = self.obs_encoders[task].action
+        return (self.head if proj is None else proj.output)(x)
 
     def condition(
         self, obs: Tensor, task: str, timesteps: list[int], record: RoutingRecord | None = None
@@ -203,12 +240,12 @@ class Denoiser(nn.Module):
     def step(self, sample: Tensor, i: int, cond: Condition) -> Tensor:
         """Inference: the predicted noise (B, H, Da) for sample (B, H, Da) at the chunk's i-th step;
         the same function as `forward` at that step's timestep."""
-        x = self.input_emb(sample) + self.pos_emb  # (B, H, d)
+        x = self.action_in(sample, cond.task) + self.pos_emb  # (B, H, d)
         norms = cond.norms
         for n, block in enumerate(self.blocks):
             blk = None if norms is None else norms[3 * n : 3 * n + 3]
             x = block.step(x, cond.mem_kv[i][n], cond.task, cond, blk, cond.moe_tables[n])
-        return self.head(adapt(self.ln_f(x), norms, -1))  # (B, H, Da)
+        return self.action_out(adapt(self.ln_f(x), norms, -1), cond.task)  # (B, H, Da)
 
     # -- training (and any single call) -----------------------------------------------------------
     def forward(
@@ -221,7 +258,7 @@ class Denoiser(nn.Module):
         record: RoutingRecord | None = None,
     ) -> Tensor:
         """sample (B, H, Da), timestep (B,), obs (B, To, Do) normalised -> predicted noise (B, H, Da)."""
-        x = self.drop(self.input_emb(sample) + self.pos_emb)  # (B, H, d)
+        x = self.drop(self.action_in(sample, task) + self.pos_emb)  # (B, H, d)
         t_tok = self.time_emb(timestep).unsqueeze(1).to(x.dtype)  # (B, 1, d)
         enc = self.obs_encoders[task]
         o_tok = enc(obs)  # (B, To, d)
@@ -232,4 +269,4 @@ class Denoiser(nn.Module):
         for n, block in enumerate(self.blocks):
             blk = None if norms is None else norms[3 * n : 3 * n + 3]
             x = block(x, mem, task, self.self_mask, self.mem_mask, aux, record, blk)
-        return self.head(adapt(self.ln_f(x), norms, -1))  # (B, H, Da)
+        return self.action_out(adapt(self.ln_f(x), norms, -1), task)  # (B, H, Da)

@@ -34,10 +34,36 @@ class StageResult:
     plan_expert_ids: list[int]
 
 
+# robosuite's Panda with the OSC_POSE arm controller (sdp/sim/envs.py): a position delta, an
+# axis-angle rotation delta (both in the base frame) and the gripper command.
+PANDA_OSC_ACTION_NAMES = (
+    "delta_x",
+    "delta_y",
+    "delta_z",
+    "delta_rot_x",
+    "delta_rot_y",
+    "delta_rot_z",
+    "gripper",
+)
+
+
+def action_names_for(demos: DemoSet, env: str | None) -> list[str] | None:
+    """The dataset's own action names (a LeRobot import records them), else the Panda OSC names for
+    a 7-dim dataset of a robosuite env, else None."""
+    names = getattr(demos, "action_names", None)
+    if names and len(names) == demos.action_dim:
+        return [str(n) for n in names]
+    if env and demos.action_dim == len(PANDA_OSC_ACTION_NAMES):
+        return list(PANDA_OSC_ACTION_NAMES)
+    return None
+
+
 def task_spec_for(
     name: str, demos: DemoSet, obs_keys: list[str] | None = None, env: str | None = None
 ) -> TaskSpec:
-    """A TaskSpec from a dataset: the named keys (default robomimic's low-dim set) with their dims."""
+    """A TaskSpec from a dataset: the named keys (default robomimic's low-dim set) with their dims.
+    `env` None and no `env_name` in the file: a task with no simulator (it learns and serves, and
+    cannot be evaluated)."""
     dims = demos.obs_dims
     keys = [canonical_obs_key(k) for k in (obs_keys or DEFAULT_OBS_KEYS)]
     missing = [k for k in keys if k not in dims]
@@ -45,8 +71,14 @@ def task_spec_for(
         raise DatasetError(
             f"the dataset has no observation {missing[0]!r}; it has {sorted(dims)}", field=missing[0]
         )
-    env = env or demos.env_args.get("env_name")
-    return TaskSpec(name=name, obs_dims={k: dims[k] for k in keys}, action_dim=demos.action_dim, env=env)
+    env = env or demos.env_args.get("env_name") or None
+    return TaskSpec(
+        name=name,
+        obs_dims={k: dims[k] for k in keys},
+        action_dim=demos.action_dim,
+        env=env,
+        action_names=action_names_for(demos, env),
+    )
 
 
 def prepare(spec: TaskSpec, demos: DemoSet, cfg: ModelConfig, val_fraction: float, seed: int):

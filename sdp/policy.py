@@ -49,19 +49,23 @@ class SparseDiffusionPolicy(nn.Module):
         return self.denoiser.moe_layers
 
     def register_task(self, spec: TaskSpec, normalizer: Normalizer) -> None:
-        """Attach a task's obs encoder and normalizer (its routers are added per layer by stages)."""
-        if spec.action_dim != self.cfg.action_dim:
-            raise ValueError(
-                f"task {spec.name!r} has action_dim {spec.action_dim}, the model {self.cfg.action_dim}"
-            )
+        """Attach a task's obs encoder and normalizer (its routers are added per layer by stages).
+
+        A task whose action_dim is not the trunk's (`cfg.action_dim`) gets its own action
+        projections with its encoder (sdp/denoiser.py, ActionProjection)."""
         if normalizer.obs_scale.numel() != spec.obs_dim:
             raise ValueError(f"normalizer has obs dim {normalizer.obs_scale.numel()}, task {spec.obs_dim}")
+        if normalizer.action_scale.numel() != spec.action_dim:
+            raise ValueError(
+                f"normalizer has action dim {normalizer.action_scale.numel()}, task {spec.action_dim}"
+            )
         self.tasks[spec.name] = spec
         self.normalizers[spec.name] = normalizer
         self.denoiser.add_obs_encoder(spec)
 
     def task_modules(self, task: str) -> list[nn.Module]:
-        """The modules that belong to one task: its routers, obs encoder and normalizer."""
+        """The modules that belong to one task: its routers, obs encoder (with its own action
+        projections, if it has them) and normalizer."""
         return [m.routers[task] for m in self.moe_layers] + [
             self.denoiser.obs_encoders[task],
             self.normalizers[task],
@@ -151,14 +155,14 @@ class SparseDiffusionPolicy(nn.Module):
     ) -> Tensor:
         """obs {key: (B, To, D)} raw -> actions (B, Ta, Da) raw. Same generator seed, same actions.
 
-        `noise` (B, H, Da) overrides the generator (the server draws it per request, then batches).
+        `noise` (B, H, Da), Da the task's action dim, overrides the generator (the server draws it per request, then batches).
         `record` collects per-token routing for every denoising step and layer, in that order.
         """
         cfg = self.cfg
         o = self.obs_tensor(obs, task)  # (B, To, Do)
         B = o.shape[0]
         if noise is None:
-            noise = torch.randn((B, cfg.horizon, cfg.action_dim), generator=generator)
+            noise = torch.randn((B, cfg.horizon, self.tasks[task].action_dim), generator=generator)
         x = noise.to(o.device, torch.float32)  # (B, H, Da)
         steps = self.schedule.ddim_timesteps(cfg.num_inference_steps)
         cond = self.denoiser.condition(o, task, steps, record)  # the memory, once for all steps
@@ -178,7 +182,12 @@ class SparseDiffusionPolicy(nn.Module):
         moe_params = {id(p) for m in self.moe_layers for p in m.parameters()}
         enc_params = {id(p) for p in self.denoiser.obs_encoders.parameters()}
         shared = sum(p.numel() for p in self.parameters() if id(p) not in moe_params | enc_params)
-        active = shared + sum(p.numel() for p in self.denoiser.obs_encoders[task].parameters())
+        enc = self.denoiser.obs_encoders[task]
+        active = shared + sum(p.numel() for p in enc.parameters())
+        if enc.action is not None:  # its own projections stand in for the trunk's input_emb and head
+            active -= sum(
+                p.numel() for m in (self.denoiser.input_emb, self.denoiser.head) for p in m.parameters()
+            )
         for layer in self.moe_layers:
             active += layer.routers[task].weight.numel()
             bank = layer.banks[0]

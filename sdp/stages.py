@@ -7,6 +7,10 @@
 | transfer  | the task's router + obs encoder                          | trunk and every expert                  |
 | fft       | everything (baseline: fine-tune all on the new task)     | -                                       |
 
+A task whose action dimension is not the trunk's has its own action projections (in Da -> d, out
+d -> Da: sdp/denoiser.py, ActionProjection) inside its obs encoder, so they train with it in
+continual and transfer stages, and the trunk's shared `input_emb` and `head` stay frozen.
+
 A router's candidates are the banks that exist when it is made, plus its stage's own bank, so no
 later stage can change an older task's actions.
 

@@ -12,7 +12,10 @@ transfer stage starts from the *source* task:
   their fresh initialisation;
 - each layer's router starts from the source's scores for the experts both can choose from;
 - the action normaliser covers the source's action range too, so the frozen head's outputs mean
-  the same actions they meant for the source (a range the new demos exceed is widened).
+  the same actions they meant for the source (a range the new demos exceed is widened). A task
+  whose action dimension differs from the source's acts through its own action projections
+  (sdp/denoiser.py, ActionProjection), which train from their fresh initialisation: its action
+  range stays its own.
 
 With identical observation keys (e.g. PickPlaceMilk after PickPlaceCan) the new task starts as the
 source's policy; training then only has to learn what differs.
@@ -80,7 +83,8 @@ def warm_start_from(policy: SparseDiffusionPolicy, task: str, source: str) -> No
         for j, e in enumerate(s.candidates):
             if e in pos:
                 r.weight[:, pos[e]] = s.weight[:, j]
-    widen_action_range(new_norm, src_norm)
+    if new_spec.action_dim == src_spec.action_dim:
+        widen_action_range(new_norm, src_norm)
 
 
 @torch.no_grad()

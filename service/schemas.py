@@ -229,11 +229,22 @@ class TaskSummary(BaseModel):
 
 class TaskDetail(BaseModel):
     name: str = Field(description="Task name.", examples=["lift"])
-    env: str | None = Field(description="robosuite env name.", examples=["Lift"])
+    env: str | None = Field(description="robosuite env name (null: no simulator).", examples=["Lift"])
     obs_keys: dict[str, int] = Field(
         description="Observation keys /act needs, with their dims.", examples=[OBS_KEYS_EXAMPLE]
     )
-    action_dim: int = Field(description="Action dimension.", examples=[7])
+    action_dim: int = Field(description="Action dimension: the numbers /act returns per step.", examples=[7])
+    action_names: list[str] | None = Field(
+        default=None,
+        description="A name per action dimension, in order (null: the dataset named none).",
+        examples=[["delta_x", "delta_y", "delta_z", "delta_rot_x", "delta_rot_y", "delta_rot_z", "gripper"]],
+    )
+    evaluable: bool = Field(
+        default=True,
+        description="Whether the task has a simulator to evaluate it in (false: a dataset with no "
+        "robosuite env, e.g. a real robot's; POST /tasks/{name}/evaluate answers 409).",
+        examples=[True],
+    )
     n_obs_steps: int | None = Field(description="To: frames of history /act takes per key.", examples=[2])
     n_action_steps: int | None = Field(description="Ta: actions /act returns.", examples=[8])
     version: int = Field(description="The version /act serves.", examples=[1])

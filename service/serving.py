@@ -341,7 +341,8 @@ class PolicyServer:
         x = prepare_obs(served.spec, served.policy.cfg.n_obs_steps, obs)
         seed = secrets.randbelow(SEED_MAX) if seed is None else seed
         cfg = served.policy.cfg
-        noise = torch.randn((1, cfg.horizon, cfg.action_dim), generator=torch.Generator().manual_seed(seed))
+        da = served.spec.action_dim  # the task's own action space (not always the trunk's)
+        noise = torch.randn((1, cfg.horizon, da), generator=torch.Generator().manual_seed(seed))
         return served, x, noise, seed
 
     async def act(self, task: str, obs: dict[str, Any], seed: int | None) -> dict[str, Any]:

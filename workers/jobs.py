@@ -20,6 +20,7 @@ from sdp.bundle import load_bundle
 from sdp.config import ModelConfig, TrainConfig
 from sdp.data.types import DatasetError
 from sdp.pipeline import run_stage
+from sdp.sim.envs import simulator_for
 from sdp.sim.evaluate import evaluate as run_rollouts
 from sdp.train import Cancelled
 from service.registry import JobInfo, NotFound, RegistryError
@@ -240,7 +241,11 @@ def evaluate(rt: Runtime, job: JobInfo, monitor: Monitor, send: Send) -> dict[st
     workers = min(rt.ws.eval_workers, episodes)
     monitor.write({"phase": "loading", "version": version})
     task_policy = rt.task_policy(task, version)
-    env = p.get("env") or task_policy.policy.tasks[task].env or task
+    env = simulator_for(p.get("env") or task_policy.policy.tasks[task].env, task)
+    if env is None:  # the API refuses these with a 409; a job queued some other way fails saying why
+        raise ValueError(
+            f"task {task!r} has no simulator (its dataset names no robosuite env): not evaluable"
+        )
     kwargs: dict[str, Any] = {
         "task": env,
         "episodes": episodes,

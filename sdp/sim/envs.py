@@ -89,6 +89,17 @@ def sim_task(task: str) -> SimTask:
     raise ValueError(f"unknown task {task!r}: expected one of {sorted(TASKS)} or a robosuite env name")
 
 
+def simulator_for(env: str | None, task: str) -> str | None:
+    """What evaluating a task rolls out in: its env (TaskSpec.env), else its own name when that is a
+    short task name or the env of one here; None when it has no simulator (a dataset recorded on a
+    real robot, with empty env_args). Cheap: it never imports robosuite."""
+    if env:
+        return env
+    if task in TASKS or any(t.env_name == task for t in TASKS.values()):
+        return task
+    return None
+
+
 def controller_config() -> dict[str, Any]:
     """robosuite's BASIC composite controller for the Panda: OSC_POSE arm (delta, base frame) + gripper.
 

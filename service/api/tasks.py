@@ -15,6 +15,7 @@ from fastapi.responses import Response
 
 from sdp.config import TASK_NAME_RE
 from sdp.data.types import DEFAULT_OBS_KEYS, canonical_obs_key
+from sdp.sim.envs import simulator_for
 from service.api import AUTH, responses
 from service.api.continual import task_record
 from service.deps import Authorized, QueueDep, ReadAuthorized, RegistryDep, SettingsDep
@@ -109,8 +110,10 @@ def learn(
 ) -> JobAccepted:
     """Queue a learn job. `auto` runs a base stage on an empty registry and a continual stage
     otherwise; learning an existing task again makes a new version. 404: unknown dataset.
-    422: an `obs_keys` entry the dataset lacks (named), or bad bounds. 409: continual/transfer with no
-    experts yet, or a stage for this task already queued or running."""
+    422: an `obs_keys` entry the dataset lacks (named), bad bounds, or `eval_every` /
+    `evaluate_episodes` for a task with no simulator. 409: continual/transfer with no experts yet, or
+    a stage for this task already queued or running. A dataset whose actions have another dimension
+    than the registry's trunk makes a task with its own action projections."""
     if not TASK_NAME_RE.match(name):
         raise ApiError(422, f"task name {name!r} must match {TASK_NAME_RE.pattern}", "name")
     dataset = registry.get_dataset(body.dataset)
@@ -127,19 +130,23 @@ def learn(
                 f"obs_keys.{i}" if body.obs_keys else "obs_keys",
             )
     mode = registry.resolve_mode(body.mode)
-    if mode != "base":
-        cfg = registry.trunk_config() or {}
-        if cfg.get("action_dim") not in (None, dataset.action_dim):
-            raise ApiError(
-                422,
-                f"the dataset's actions have {dataset.action_dim} dims, the registry's model {cfg['action_dim']}",
-                "dataset",
-            )
+    # a dataset whose actions have another dimension than the trunk's is fine: the task gets its own
+    # action projections (sdp/denoiser.py, ActionProjection)
+    env = body.env or dataset.env_args.get("env_name") or None
+    if simulator_for(env, name) is None:
+        for field, value in (("eval_every", body.eval_every), ("evaluate_episodes", body.evaluate_episodes)):
+            if value:
+                raise ApiError(
+                    422,
+                    f"{field}: task {name!r} has no simulator to evaluate in (the dataset's env_args name "
+                    "no robosuite env, and `env` is not given): leave it null, or give `env`",
+                    field,
+                )
     params = {
         "mode": mode,
         "requested_mode": body.mode,
         "dataset": dataset.sha256,
-        "env": body.env or dataset.env_args.get("env_name"),
+        "env": env,
         "obs_keys": keys,
         "steps": body.steps,
         "evaluate_episodes": body.evaluate_episodes,
@@ -172,15 +179,24 @@ def set_alias(name: TaskName, body: AliasRequest, registry: RegistryDep) -> dict
     status_code=202,
     response_model=JobAccepted,
     dependencies=[Authorized],
-    responses=responses(*AUTH, 404, 422, 503),
+    responses=responses(*AUTH, 404, 409, 422, 503),
 )
 def evaluate(
     name: TaskName, registry: RegistryDep, queue: QueueDep, body: EvaluateRequest | None = None
 ) -> JobAccepted:
     """Queue robosuite rollouts of the current (or given) version. The job's result is
-    `{"success_rate", "episodes": [...], ...}` and is stored with the version."""
+    `{"success_rate", "episodes": [...], ...}` and is stored with the version. 409 for a task with
+    no simulator (a dataset with no robosuite env, as a real robot's): it learns and serves, and
+    cannot be evaluated here."""
     body = body or EvaluateRequest()
     detail = registry.task_detail(name)
+    if not detail["evaluable"]:
+        raise ApiError(
+            409,
+            f"task {name!r} has no simulator: its dataset names no robosuite env (empty env_args), so "
+            "it cannot be evaluated here; it learns and serves /act as any other task",
+            "name",
+        )
     version = body.version or detail["version"]
     if body.version is not None and body.version not in [v["version"] for v in detail["versions"]]:
         raise ApiError(404, f"task {name!r} has no version {body.version}", "version")

@@ -9,6 +9,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from sdp.continual_metrics import TaskSeries, continual_metrics
+from sdp.sim.envs import simulator_for
 from service.dashboard import schemas as m
 from service.dashboard.queries import (
     EVAL_COLUMNS,
@@ -18,7 +19,7 @@ from service.dashboard.queries import (
     check_layer,
     stages,
 )
-from service.models import CurvePoint, Evaluation, Expert
+from service.models import CurvePoint, Evaluation, Expert, RouterVersion
 from service.registry.types import TRUNK_STAGES
 
 RARE_USAGE = 0.5  # flagged below half a uniform router's share, 1/(2 C): see `pool`
@@ -45,6 +46,7 @@ def continual(s: Session) -> m.ContinualView:
     columns: list[str] = []
     for x in st:
         columns += [t for t in sorted(x.tasks) if t not in columns]
+    no_sim = _not_evaluable(s)
     version: dict[str, int] = {}
     rows: list[m.MatrixRow] = []
     previous: dict[str, m.MatrixCell] = {}
@@ -65,6 +67,7 @@ def continual(s: Session) -> m.ContinualView:
                 evaluated_later=later,
                 fell=False,
                 delta=None,
+                evaluable=(task, v) not in no_sim,
             )
             before = previous.get(task)
             if e is not None and before is not None and before.success_rate is not None:
@@ -78,6 +81,12 @@ def continual(s: Session) -> m.ContinualView:
     return m.ContinualView(
         tasks=columns, rows=rows, curves=curves, metrics=_metrics(st, columns, rows, curves)
     )
+
+
+def _not_evaluable(s: Session) -> set[tuple[str, int]]:
+    """(task, version) of every version with no simulator to evaluate it in (sdp.sim.envs)."""
+    rows = s.execute(select(RouterVersion.task, RouterVersion.version, RouterVersion.spec))
+    return {(r.task, r.version) for r in rows if simulator_for(r.spec.get("env"), r.task) is None}
 
 
 def _curves(s: Session, st: list[StageInfo]) -> list[m.StageCurve]:

@@ -102,6 +102,8 @@ def tasks_html(view: m.TasksView) -> str:
                 f"<b>{pct(e.success_rate, 1)}</b> of {e.episodes} episodes"
                 f"<br><small>95% CI {pct(lo)}–{pct(hi)} · {_when(e.created_at)}</small>{more}"
             )
+        elif not t.evaluable:
+            success = '<span class="muted not-evaluable">not evaluable</span><br><small>no simulator</small>'
         else:
             success = f'<span class="muted">not evaluated</span><br><small><code>sdp evaluate {esc(t.name)}</code></small>'
         p = t.params

@@ -16,6 +16,7 @@ from typing import Any
 from sqlalchemy import ColumnElement, Text, and_, cast, func, select
 from sqlalchemy.orm import Session
 
+from sdp.sim.envs import simulator_for
 from service.dashboard import schemas as m
 from service.dashboard.cache import LRU
 from service.models import Alias, Evaluation, Expert, Job, RouterCandidate, RouterVersion, StageRecord, Task
@@ -213,7 +214,7 @@ def tasks(s: Session) -> m.TasksView:
     for r in found:
         evals[r.task].append(_eval_summary(r, flags[r.id]))
     rows = []
-    for t in s.execute(select(Task.name, Task.env).order_by(Task.name)):
+    for t in s.execute(select(Task.name, Task.env, Task.action_dim).order_by(Task.name)):
         rv = current.get(t.name)
         made_by = None
         if rv is not None:
@@ -230,6 +231,8 @@ def tasks(s: Session) -> m.TasksView:
                 params=m.Params(**(rv.params or {})) if rv else m.Params(),
                 evaluations=evals.get(t.name, []),
                 n_candidates=[len(c) for c in rv.candidates] if rv else [],
+                action_dim=t.action_dim,
+                evaluable=simulator_for(t.env, t.name) is not None,
             )
         )
     return m.TasksView(tasks=rows)

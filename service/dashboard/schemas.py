@@ -45,6 +45,8 @@ class TaskRow(BaseModel):
     params: Params
     evaluations: list[EvalSummary] = Field(description="evaluations of the current version, newest first")
     n_candidates: list[int] = Field(description="per layer: experts the current router may select")
+    action_dim: int | None = Field(default=None, description="numbers per action step")
+    evaluable: bool = Field(default=True, description="False: no simulator to evaluate the task in")
 
 
 class Overview(BaseModel):
@@ -127,7 +129,14 @@ class MatrixCell(BaseModel):
         description="the task's latest version as of this stage (None: not learned yet)"
     )
     evaluation_id: int | None = Field(description="the evaluation shown (None: not evaluated)")
-    success_rate: float | None = Field(description="its success rate (None: not evaluated, not 0)")
+    success_rate: float | None = Field(
+        description="its success rate (None: not evaluated, or not evaluable; never 0 for those)"
+    )
+    evaluable: bool = Field(
+        default=True,
+        description="False: the task has no simulator (a dataset with no robosuite env), so the cell "
+        "shows 'not evaluable'",
+    )
     episodes: int | None = Field(description="its episodes")
     ci95: tuple[float, float] | None = Field(description="Wilson 95% interval of the success rate")
     evaluated_later: bool = Field(description="measured after the next stage (the same, unchanged version)")

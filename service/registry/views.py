@@ -10,6 +10,7 @@ from sqlalchemy.orm import Session
 
 from sdp.artifacts import sha256
 from sdp.bundle import write_bundle
+from sdp.sim.envs import simulator_for
 from service.models import Alias, Blob, Evaluation, Expert, RouterCandidate, RouterVersion, Task
 from service.registry import loading
 from service.registry.base import RegistryBase
@@ -115,6 +116,8 @@ class ViewsMixin(RegistryBase):
                 "env": rv.spec.get("env", task.env),
                 "obs_keys": dict(rv.spec["obs_dims"]),
                 "action_dim": rv.spec["action_dim"],
+                "action_names": rv.spec.get("action_names"),
+                "evaluable": simulator_for(rv.spec.get("env", task.env), name) is not None,
                 "n_obs_steps": cfg.get("n_obs_steps"),
                 "n_action_steps": cfg.get("n_action_steps"),
                 "version": rv.version,

@@ -53,7 +53,7 @@
         label: t.name + " v" + t.version, task: t.name, version: t.version, evaluated: !!e,
         rate: e ? e.success_rate : null, lo: e ? e.ci95[0] : null, hi: e ? e.ci95[1] : null,
         episodes: e ? e.episodes : null, ci: e ? ci(e.ci95) : "–", evaluation: e ? e.id : null,
-        note: e ? pct(e.success_rate) + "  n=" + e.episodes : "not evaluated yet",
+        note: e ? pct(e.success_rate) + "  n=" + e.episodes : t.evaluable === false ? "not evaluable (no simulator)" : "not evaluated yet",
       };
     });
     var y = { field: "label", type: "nominal", sort: null, title: null, axis: { labelFontSize: 12, labelColor: INK } };

@@ -13,14 +13,16 @@
     });
     view.rows.forEach(function (r, i) {
       r.cells.forEach(function (c) {
-        var state = c.version === null ? "not learned" : c.success_rate === null ? "not evaluated" : "measured";
+        var state = c.version === null ? "not learned" : c.success_rate !== null ? "measured" :
+          c.evaluable === false ? "not evaluable" : "not evaluated";
         cells.push({
           row: rows[i], stage: stageLabel(r.index, r.stage.kind, r.tasks), task: c.task, version: c.version, state: state,
           rate: c.success_rate, episodes: c.episodes, ci: ci(c.ci95), evaluation: c.evaluation_id, fell: c.fell,
           delta: c.delta === null ? null : Math.round(100 * c.delta), later: c.evaluated_later ? "yes (the same version)" : "no",
           isNew: r.tasks.indexOf(c.task) >= 0, dark: c.success_rate !== null && c.success_rate > 0.6,
-          main: state === "measured" ? pct(c.success_rate) + (c.evaluated_later ? "*" : "") : state === "not learned" ? "not learned yet" : "v" + c.version + ": not evaluated",
-          sub: state === "measured" ? "n=" + c.episodes + " · [" + ci(c.ci95).replace("–", ", ") + "]" : "",
+          main: state === "measured" ? pct(c.success_rate) + (c.evaluated_later ? "*" : "") : state === "not learned" ? "not learned yet" :
+            "v" + c.version + ": " + state,
+          sub: state === "not evaluable" ? "no simulator" : state === "measured" ? "n=" + c.episodes + " · [" + ci(c.ci95).replace("–", ", ") + "]" : "",
           badge: c.fell && c.delta !== null ? "▼" + Math.abs(Math.round(100 * c.delta)) : "",
         });
       });
@@ -48,6 +50,8 @@
           { transform: [{ filter: "datum.state === 'not learned'" }], mark: { type: "rect", fill: "#f3f4f6", width: cw - 4, height: ch - 4 } },
           { transform: [{ filter: "datum.state === 'not evaluated'" }],
             mark: { type: "rect", fill: "#fff", stroke: "#b4bcc6", strokeDash: [4, 3], width: cw - 4, height: ch - 4 } },
+          { name: "noeval", transform: [{ filter: "datum.state === 'not evaluable'" }],
+            mark: { type: "rect", fill: "#f3f4f6", stroke: "#b4bcc6", width: cw - 4, height: ch - 4 } },
           { name: "cell", transform: [{ filter: measured }], mark: { type: "rect", width: cw - 4, height: ch - 4 },
             encoding: {
               color: { field: "rate", type: "quantitative", scale: { scheme: "greens", domain: [0, 1] }, title: "success rate",
@@ -59,8 +63,10 @@
             encoding: { text: { field: "main" }, color: { condition: { test: "datum.dark", value: "#fff" }, value: INK } } },
           { transform: [{ filter: measured }], mark: text({ fontSize: 10, dy: 12 }),
             encoding: { text: { field: "sub" }, color: { condition: { test: "datum.dark", value: "#fff" }, value: INK } } },
-          { transform: [{ filter: "!(" + measured + ")" }], mark: text({ fontSize: 10 }),
+          { name: "unmeasured", transform: [{ filter: "!(" + measured + ")" }], mark: text({ fontSize: 10 }),
             encoding: { text: { field: "main" }, color: { condition: { test: "datum.state === 'not learned'", value: GREY }, value: MUTED } } },
+          { name: "nosim", transform: [{ filter: "datum.state === 'not evaluable'" }], mark: text({ fontSize: 9, dy: 13 }),
+            encoding: { text: { field: "sub" }, color: { value: MUTED } } },
           { transform: [{ filter: "datum.badge" }], mark: { type: "rect", fill: "#fff", cornerRadius: 8, width: 40, height: 16, xOffset: cw / 2 - 28, yOffset: -ch / 2 + 14 } },
           { name: "fell", transform: [{ filter: "datum.badge" }], mark: text({ fontSize: 11, fontWeight: 700, color: RED, xOffset: cw / 2 - 28, yOffset: -ch / 2 + 14 }),
             encoding: { text: { field: "badge" } } },

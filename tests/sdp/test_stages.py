@@ -122,9 +122,9 @@ def test_stage_preconditions(small_cfg: ModelConfig) -> None:
     with pytest.raises(ValueError, match="ids"):
         spec_b, _, norm_b = make_task("b", 1, small_cfg)
         add_task(policy, spec_b, Stage.CONTINUAL, {"b": norm_b}, new_expert_ids=[9])
-    with pytest.raises(ValueError, match="action_dim"):
-        bad = TaskSpec("z", dict(OBS_DIMS), action_dim=3)
-        add_task(policy, bad, Stage.TRANSFER, {"z": Normalizer(bad.obs_dim, 3)})
+    with pytest.raises(ValueError, match="action dim 7, task 3"):  # another action dim is fine, a
+        bad = TaskSpec("z", dict(OBS_DIMS), action_dim=3)  # normalizer of the wrong one is not
+        add_task(policy, bad, Stage.TRANSFER, {"z": Normalizer(bad.obs_dim, 7)})
 
 
 def test_relearning_a_task_replaces_only_that_task(small_cfg: ModelConfig) -> None:

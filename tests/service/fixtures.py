@@ -195,8 +195,9 @@ def build_stage(
 ) -> StageBuilt:
     """Train a stage on synthetic demos `kind` from the registry's library (not registered yet)."""
     policy, lib = registry.build_policy_for_stage(task, mode, cfg or small_config())
-    spec = TaskSpec(task, dict(OBS_DIMS))
-    ds = WindowDataset(synthetic_demos(kind, 6, 30).episodes, spec, policy.cfg)
+    demos = synthetic_demos(kind, 6, 30)
+    spec = TaskSpec(task, dict(OBS_DIMS), env=demos.env_args["env_name"])  # as sdp.pipeline.task_spec_for
+    ds = WindowDataset(demos.episodes, spec, policy.cfg)
     norm = Normalizer.fit(*ds.frames())
     n_new = {"base": policy.cfg.n_experts, "continual": policy.cfg.n_new_experts}.get(lib.mode, 0)
     ids = registry.allocate_expert_ids(job_id, n_new)

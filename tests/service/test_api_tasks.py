@@ -292,7 +292,7 @@ def test_evaluate_queues_a_job(populated: Registry, client: TestClient, settings
         "episodes": 3,
         "max_steps": 50,
         "seed": 1,
-        "env": None,
+        "env": "Synthetic0",
     }
     assert broker_messages(settings) == [{"task": "sdp.evaluate", "id": job["job_id"]}]
     assert client.post("/tasks/a/evaluate").status_code == 202  # every field has a default
