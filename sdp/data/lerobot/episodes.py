@@ -170,6 +170,8 @@ def _parquet_rows(path: Path, rel: str) -> list[dict[str, Any]]:
         names = pq.read_schema(path).names
         keep = [c for c in names if not c.startswith("stats/")]  # per-episode stats are not needed
         table = pq.read_table(path, columns=keep)
+    except MemoryError:  # out of memory (the child's limit) is not the file's fault
+        raise
     except (OSError, pa.ArrowException) as exc:
         raise DatasetError(f"{rel} is not a readable parquet file: {exc}", field=rel) from exc
     for col in ("episode_index", "length"):

@@ -151,6 +151,8 @@ class _DataFiles:
         try:
             meta = pq.read_metadata(path)
             schema = meta.schema.to_arrow_schema()
+        except MemoryError:  # out of memory (the child's limit) is not the file's fault
+            raise
         except (OSError, pa.ArrowException) as exc:
             raise DatasetError(f"{rel} is not a readable parquet file: {exc}", field=rel) from exc
         index_cols = ["timestamp", "frame_index", "episode_index"] + (
@@ -171,6 +173,8 @@ class _DataFiles:
             )
         try:
             table = pq.read_table(path, columns=index_cols + self.wanted)
+        except MemoryError:  # out of memory (the child's limit) is not the file's fault
+            raise
         except (OSError, pa.ArrowException) as exc:
             raise DatasetError(f"{rel} cannot be read: {exc}", field=rel) from exc
         self.table, self.path = table, rel

@@ -65,6 +65,8 @@ def decode_span(
                 frames.append(frame.to_ndarray(format="rgb24"))
     except DatasetError:
         raise
+    except MemoryError:  # out of memory (the child's limit) is not the file's fault
+        raise
     except AV_ERRORS as exc:
         raise DatasetError(f"{span.path} cannot be decoded: {exc}", field=span.path) from exc
     if extra or len(frames) != length:
@@ -84,6 +86,8 @@ def decode_image(data: bytes, where: str) -> np.ndarray:
         with av.open(io.BytesIO(data), "r") as container:
             frame = next(container.decode(video=0))
             return frame.to_ndarray(format="rgb24")
+    except MemoryError:  # out of memory (the child's limit) is not the file's fault
+        raise
     except (StopIteration, *AV_ERRORS) as exc:
         raise DatasetError(f"{where}: an image cannot be decoded ({exc})", field=where) from exc
 

@@ -272,3 +272,22 @@ def test_an_archive_of_a_dataset_folder_imports(tmp_path, v3, kind):
     assert summary["n_demos"] == 1 and summary["n_samples"] == LENGTHS[1]
     assert summary["lerobot"]["source"] == "so101"
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith("lerobot-")] == []  # cleaned up
+
+
+def test_the_upload_converter_runs_in_a_child_under_a_memory_limit(tmp_path, v3):
+    from sdp.data.lerobot.convert import convert_in_child
+
+    archive = tmp_path / "ds.zip"
+    with zipfile.ZipFile(archive, "w") as z:
+        for f in sorted(v3.rglob("*")):
+            z.write(f, f"ds/{f.relative_to(v3)}")
+    summary = convert_in_child(
+        archive, tmp_path / "ok.hdf5", episodes="0-1", max_bytes=1 << 30, memory_bytes=4 << 30
+    )
+    assert summary["n_demos"] == 2 and summary["action_names"] == ["shoulder_pan", "shoulder_lift", "gripper"]
+    with pytest.raises(DatasetError) as e:  # 64 MiB of address space: not even the imports fit
+        convert_in_child(archive, tmp_path / "no.hdf5", max_bytes=1 << 30, memory_bytes=64 << 20)
+    assert e.value.field == "file"
+    with pytest.raises(DatasetError) as e:
+        convert_in_child(archive, tmp_path / "no.hdf5", keys="[1, 2]")
+    assert e.value.field == "keys"
