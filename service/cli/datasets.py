@@ -209,6 +209,16 @@ def export_cmd(
             help="Frames per second. Default: the source's, else its env's control_freq, else 20.",
         ),
     ] = None,
+    state_keys: Annotated[
+        str | None,
+        typer.Option(
+            "--state-keys",
+            show_default=False,
+            help="Low-dim keys also written, concatenated in this order, as observation.state (what "
+            "LeRobot's policies read), comma-separated; 'none' for none. Default: object, robot0_eef_pos, "
+            "robot0_eef_quat, robot0_gripper_qpos when the dataset has them all.",
+        ),
+    ] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace a non-empty --out folder.")] = False,
     url: Url = None,
     token: Token = None,
@@ -247,6 +257,7 @@ def export_cmd(
                     codec=codec.value,
                     crf=crf,
                     overwrite=overwrite,
+                    state_keys=_state_keys(state_keys),
                     progress=lambda n, total: bar.update(job, completed=n),
                 )
         except DatasetError as e:
@@ -257,6 +268,12 @@ def export_cmd(
         f"at {info['fps']:g} fps, features {', '.join(k for k in info['features'] if '.' in k or k == 'action')}",
         markup=False,
     )
+
+
+def _state_keys(text: str | None) -> list[str] | None:
+    if text is None:
+        return None
+    return [] if text.strip().lower() == "none" else [k.strip() for k in text.split(",") if k.strip()]
 
 
 @datasets_app.command("list")

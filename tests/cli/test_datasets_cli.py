@@ -65,7 +65,16 @@ def test_help_explains_the_commands_and_options():
     for text in ("--episodes", "--map", "--out", "HF_LEROBOT_HOME", "Nothing is downloaded"):
         assert text in out
     out = plain(run_cli("datasets", "export", "--help", env=env).stdout)
-    for text in ("--format", "lerobot-v3", "--out", "--images", "--video-codec", "--crf", "--fps"):
+    for text in (
+        "--format",
+        "lerobot-v3",
+        "--out",
+        "--images",
+        "--video-codec",
+        "--crf",
+        "--fps",
+        "--state-keys",
+    ):
         assert text in out
 
 
@@ -138,6 +147,16 @@ def test_export_a_local_file_and_import_it_back(tmp_path):
     )
     res = run_cli("datasets", "export", str(tmp_path / "lift.hdf5"), "--out", str(tmp_path / "lr"))
     assert res.exit_code == 1 and "--overwrite" in res.stderr
+    res = run_cli(
+        "datasets",
+        "export",
+        str(tmp_path / "lift.hdf5"),
+        "--out",
+        str(tmp_path / "lr2"),
+        "--state-keys",
+        "nope",
+    )
+    assert res.exit_code == 2 and "field: state_keys" in res.stderr
     assert (
         run_cli("datasets", "import", str(tmp_path / "lr"), "--out", str(tmp_path / "back.hdf5")).exit_code
         == 0

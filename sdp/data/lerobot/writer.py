@@ -33,7 +33,7 @@ import pyarrow.parquet as pq
 from sdp.data.lerobot import stats as st
 from sdp.data.lerobot.meta import ACTIONS, CAMERA_PREFIXES, DONES, REWARDS, V3
 from sdp.data.lerobot.video import VideoWriter, encode_png
-from sdp.data.types import IMAGE_SUFFIX, DatasetError, DemoSet, Episode
+from sdp.data.types import DEFAULT_OBS_KEYS, IMAGE_SUFFIX, DatasetError, DemoSet, Episode
 
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
@@ -41,6 +41,7 @@ EPISODES_PATH = "meta/episodes/chunk-000/file-000.parquet"
 CHUNKS_SIZE = 1000  # files per chunk folder
 DATA_FILE_MB, VIDEO_FILE_MB = 100, 500  # a new file once the current one passes this size
 DEFAULT_FPS = 20.0  # robosuite's control frequency
+STATE = "observation.state"  # what LeRobot's policies take as the robot state
 Progress = Callable[[int, int], None]
 
 
@@ -74,15 +75,21 @@ def write_lerobot(
     crf: int | None = None,
     robot_type: str | None = None,
     overwrite: bool = False,
+    state_keys: list[str] | None = None,
     progress: Progress | None = None,
 ) -> Path:
     """Write `demos` to the folder `out` as LeRobotDataset v3.0. `fps`: default the source's
     (DemoSet.lerobot), else the env's control_freq, else 20. `images`: cameras as PNG in the parquet
     (exact) instead of video (`codec` av1 or h264 at `crf`: default 30 for av1, as LeRobot, and 23
-    for h264). `out` must not exist, or be empty, unless `overwrite`."""
+    for h264). `out` must not exist, or be empty, unless `overwrite`. `state_keys`: low-dim keys
+    also written, concatenated in that order, as `observation.state` for LeRobot's policies (default
+    robomimic's standard set when the demos have all of it; [] for none); importing the export drops
+    it again, since the keys themselves are there."""
     out = Path(out)
     if not demos.episodes:
         raise DatasetError("no episodes to write", field="data")
+    names = lerobot_names(demos)
+    state = _state_keys(demos, names, state_keys)
     if out.exists() and any(out.iterdir()):
         if not overwrite:
             raise FileExistsError(f"{out} exists and is not empty")
@@ -90,15 +97,22 @@ def write_lerobot(
     meta = demos.lerobot or {}
     kwargs = demos.env_args.get("env_kwargs") if isinstance(demos.env_args.get("env_kwargs"), dict) else {}
     fps = float(fps or meta.get("fps") or (kwargs or {}).get("control_freq") or DEFAULT_FPS)
-    names = lerobot_names(demos)
     tasks, episode_tasks = _tasks(demos)
-    w = _Writer(out, fps, names, images, codec, crf)
+    w = _Writer(out, fps, names, images, codec, crf, state)
     for i, ep in enumerate(demos.episodes):
         w.add(i, ep, episode_tasks[i], tasks.index(episode_tasks[i]))
         if progress is not None:
             progress(i + 1, len(demos.episodes))
     w.close()
     features = _features(demos, names, fps, images, codec)
+    if state:
+        dims = {k: demos.episodes[0].obs[k].shape[1] for k in state}
+        features[STATE] = {
+            "dtype": "float32",
+            "shape": [sum(dims.values())],
+            "names": [f"{k}_{i}" for k, d in dims.items() for i in range(d)],
+        }
+    hint = {v: k for k, v in names.items()} | ({STATE: ""} if state else {})
     info = {
         "codebase_version": V3,
         "robot_type": robot_type or meta.get("robot_type"),
@@ -113,7 +127,7 @@ def write_lerobot(
         "data_path": DATA_PATH,
         "video_path": VIDEO_PATH if (demos.episodes[0].images and not images) else None,
         "features": features,
-        "sdp": {"keys": {v: k for k, v in names.items()}, "env_args": demos.env_args},
+        "sdp": {"keys": hint, "env_args": demos.env_args},
     }
     (out / "meta").mkdir(parents=True, exist_ok=True)
     (out / "meta" / "info.json").write_text(json.dumps(info, indent=4))
@@ -123,6 +137,24 @@ def write_lerobot(
     path.parent.mkdir(parents=True, exist_ok=True)
     pq.write_table(pa.Table.from_pylist(w.episodes), path)
     return out
+
+
+def _state_keys(demos: DemoSet, names: dict[str, str], given: list[str] | None) -> list[str]:
+    obs = demos.episodes[0].obs
+    if given is None:
+        given = list(DEFAULT_OBS_KEYS) if all(k in obs for k in DEFAULT_OBS_KEYS) else []
+    if not given:
+        return []
+    missing = [k for k in given if k not in obs]
+    if missing:
+        raise DatasetError(
+            f"state keys {missing} are not low-dim keys of the demos ({sorted(obs)})", field="state_keys"
+        )
+    if STATE in names.values():
+        raise DatasetError(
+            f"the demos already have a key named {STATE!r}: give no state keys", field="state_keys"
+        )
+    return list(given)
 
 
 def _tasks(demos: DemoSet) -> tuple[list[str], list[str]]:
@@ -221,8 +253,16 @@ class _Writer:
     """Frames into data files and video files, rolling to the next file past the size limits."""
 
     def __init__(
-        self, out: Path, fps: float, names: dict[str, str], images: bool, codec: str, crf: int | None
+        self,
+        out: Path,
+        fps: float,
+        names: dict[str, str],
+        images: bool,
+        codec: str,
+        crf: int | None,
+        state: list[str],
     ):
+        self.state = state
         self.out, self.fps, self.names, self.images, self.codec, self.crf = (
             out,
             fps,
@@ -268,6 +308,10 @@ class _Writer:
                 v = np.ascontiguousarray(values, dtype=np.float32)
                 cols[name] = pa.FixedSizeListArray.from_arrays(pa.array(v.reshape(-1)), v.shape[1])
             ep_stats[name] = st.numeric_stats(np.asarray(values, np.float32).reshape(t, -1))
+        if self.state:
+            v = np.ascontiguousarray(np.concatenate([ep.obs[k] for k in self.state], 1), dtype=np.float32)
+            cols[STATE] = pa.FixedSizeListArray.from_arrays(pa.array(v.reshape(-1)), v.shape[1])
+            ep_stats[STATE] = st.numeric_stats(v)
         ts = (np.arange(t) / self.fps).astype(np.float32)
         book: dict[str, np.ndarray] = {
             "timestamp": ts,

@@ -16,7 +16,7 @@ from sdp.data.lerobot import writer as lerobot_writer
 from sdp.data.lerobot.convert import import_to_hdf5
 from sdp.data.robomimic import read_demos, write_demos
 from sdp.data.synthetic import synthetic_demos
-from sdp.data.types import DemoSet
+from sdp.data.types import DatasetError, DemoSet
 from tests.sdp.data.lerobot_fixtures import ACTION_NAMES, CAM, frames, psnr, write_v3
 
 LENGTH, N = 12, 3
@@ -83,6 +83,10 @@ def test_the_export_follows_the_v3_layout(tmp_path):
     feats = info["features"]
     assert feats["action"] == {"dtype": "float32", "shape": [7], "names": None}
     assert feats["observation.object"]["shape"] == [6]
+    # robomimic's standard keys also concatenated as LeRobot's observation.state, in order
+    assert feats["observation.state"]["shape"] == [6 + 3 + 4 + 2]
+    assert feats["observation.state"]["names"][:2] == ["object_0", "object_1"]
+    assert feats["observation.state"]["names"][-1] == "robot0_gripper_qpos_1"
     cam = feats["observation.images.agentview"]
     assert cam["dtype"] == "video" and cam["shape"] == [32, 32, 3]
     assert cam["info"]["video.pix_fmt"] == "yuv420p" and cam["info"]["video.fps"] == 20.0
@@ -94,6 +98,12 @@ def test_the_export_follows_the_v3_layout(tmp_path):
     assert data.schema.field("timestamp").type == pa.float32()
     assert data["index"].to_pylist() == list(range(N * LENGTH))
     assert data["next.done"].type == pa.bool_()
+
+    demos = robosuite_like()
+    state = np.asarray(data["observation.state"].to_pylist()[:LENGTH], np.float32)
+    ep0 = demos.episodes[0].obs
+    keys = ("object", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
+    np.testing.assert_array_equal(state, np.concatenate([ep0[k] for k in keys], 1))
 
     eps = pq.read_table(out / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
     assert [e["episode_index"] for e in eps] == list(range(N))
@@ -157,3 +167,20 @@ def test_an_existing_folder_is_not_overwritten_unless_asked(tmp_path):
         write_lerobot(robosuite_like(1, 4), tmp_path / "ds")
     write_lerobot(robosuite_like(1, 4), tmp_path / "ds", overwrite=True)
     assert not (tmp_path / "ds" / "keep.txt").exists()
+
+
+def test_state_keys_choose_what_observation_state_concatenates(tmp_path):
+    demos = robosuite_like(1, 4)
+    out = write_lerobot(demos, tmp_path / "a", state_keys=["robot0_eef_pos"])
+    info = json.loads((out / "meta/info.json").read_text())
+    assert info["features"]["observation.state"]["names"] == [
+        "robot0_eef_pos_0",
+        "robot0_eef_pos_1",
+        "robot0_eef_pos_2",
+    ]
+    assert read_lerobot(out).obs_dims == demos.obs_dims  # dropped again on import: the keys are there
+    out = write_lerobot(demos, tmp_path / "b", state_keys=[])
+    assert "observation.state" not in json.loads((out / "meta/info.json").read_text())["features"]
+    with pytest.raises(DatasetError) as e:
+        write_lerobot(demos, tmp_path / "c", state_keys=["nope"])
+    assert e.value.field == "state_keys"
