@@ -10,7 +10,9 @@
 
 Keys: `actions` -> `action`, `<cam>_image` -> `observation.images.<cam>`, a low-dim key -> itself
 if it starts with `observation.`, else `observation.<key>`; a dataset imported from LeRobot gets its
-own names back (DemoSet.lerobot["features"]). info.json also carries an `sdp` entry ({"keys":
+own names back (DemoSet.lerobot["features"]). LeRobot's policies read the robot state from
+`observation.state`: robomimic's standard low-dim keys (or `state_keys`) are also written there,
+concatenated. info.json also carries an `sdp` entry ({"keys":
 {LeRobot name: key}, "env_args": {...}}, which LeRobot ignores) so that importing the export gives
 back the same keys and the robosuite env. MuJoCo states and model files are not exported.
 
