@@ -103,7 +103,9 @@ def _units() -> list[Unit]:
         )
     u.append(Unit("bread/scratch", "bread", "base", None, steps, "from scratch, same steps (the bar)"))
     # the MI study (Deliver 4): the continual can stage after lift/default with and without the MI
-    # term, 3 seeds each (TrainConfig.seed: new experts' init, batches, noise), 1500 steps
+    # term, 3 seeds each (TrainConfig.seed: new experts' init, batches, noise), 1000 steps: early in
+    # the stage, where the paper says the router favours the frozen experts and the MI term pulls it
+    # to the new ones (can reaches about 0.65 there, so a difference has room to show)
     for seed in (1, 2, 3):
         for arm, mi in (("on", True), ("off", False)):
             u.append(
@@ -112,7 +114,7 @@ def _units() -> list[Unit]:
                     "can",
                     "continual",
                     "lift/default",
-                    1500,
+                    1000,
                     f"continual can, MI {arm}, seed {seed}",
                     train={"seed": seed},
                     stage_opts={"with_mi": mi},
