@@ -14,6 +14,7 @@ URL. Both are `ClientError`s.
 
 from __future__ import annotations
 
+import base64
 import contextlib
 import os
 import re
@@ -333,8 +334,9 @@ def wire_obs(obs: Mapping[str, Any]) -> dict[str, Any]:
     - `observation.state` and other low-dim keys go under their own names, as a task imported from
       a LeRobotDataset observes them.
     - A camera `observation.images.<cam>` goes as `<cam>_image`, the task's image key (the
-      importer's names), as uint8 (H, W, 3) frames: a channel-first frame (3, H, W) is transposed,
-      and a float frame in [0, 1] (a LeRobot policy's input) is scaled to 0..255.
+      importer's names), as uint8 (H, W, 3) frames (one, or the last To): a channel-first frame
+      (3, H, W) is transposed, and a float frame in [0, 1] (a LeRobot policy's input) is scaled to
+      0..255. They are sent raw, `{"shape": [..., H, W, 3], "data": base64 of the bytes}`.
     """
     out: dict[str, Any] = {}
     for key, value in obs.items():
@@ -342,7 +344,9 @@ def wire_obs(obs: Mapping[str, Any]) -> dict[str, Any]:
             continue
         arr = _numpy(value)
         if key.startswith(LEROBOT_IMAGE_PREFIX):
-            out[key[len(LEROBOT_IMAGE_PREFIX) :] + "_image"] = _frames(arr).tolist()
+            frames = np.ascontiguousarray(_frames(arr))
+            raw = base64.b64encode(frames.tobytes()).decode("ascii")
+            out[key[len(LEROBOT_IMAGE_PREFIX) :] + "_image"] = {"shape": list(frames.shape), "data": raw}
         else:
             out[key] = arr.tolist()
     return out

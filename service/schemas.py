@@ -111,7 +111,8 @@ class LearnRequest(Request):
         default=None,
         min_length=1,
         max_length=64,
-        description="Observation keys to use; null: object, robot0_eef_pos, robot0_eef_quat, robot0_gripper_qpos. "
+        description="Observation keys to use; null: object, robot0_eef_pos, robot0_eef_quat, robot0_gripper_qpos, "
+        "or every low-dim key of a dataset that lacks them (e.g. observation.state of a LeRobot import). "
         "`object-state` is accepted for `object`.",
         examples=[["object", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos"]],
     )

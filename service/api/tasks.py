@@ -109,7 +109,8 @@ def learn(
     name: TaskName, body: LearnRequest, registry: RegistryDep, queue: QueueDep, settings: SettingsDep
 ) -> JobAccepted:
     """Queue a learn job. `auto` runs a base stage on an empty registry and a continual stage
-    otherwise; learning an existing task again makes a new version. 404: unknown dataset.
+    otherwise; learning an existing task again makes a new version. `obs_keys` null: robomimic's
+    standard low-dim set, or, for a dataset without it, every low-dim key it has. 404: unknown dataset.
     422: an `obs_keys` entry the dataset lacks (named), bad bounds, or `eval_every` /
     `evaluate_episodes` for a task with no simulator. 409: continual/transfer with no experts yet, or
     a stage for this task already queued or running. A dataset whose actions have another dimension
@@ -119,7 +120,10 @@ def learn(
     dataset = registry.get_dataset(body.dataset)
     if body.steps is not None and body.steps > settings.max_train_steps:
         raise ApiError(422, f"steps must be at most {settings.max_train_steps}", "steps")
-    keys = [canonical_obs_key(k) for k in (body.obs_keys or DEFAULT_OBS_KEYS)]
+    defaults = list(DEFAULT_OBS_KEYS)
+    if not all(k in dataset.obs_dims for k in defaults):  # not robomimic's set (a LeRobot import, say)
+        defaults = list(dataset.obs_dims)  # every low-dim key the dataset has, e.g. observation.state
+    keys = [canonical_obs_key(k) for k in (body.obs_keys or defaults)]
     for i, key in enumerate(keys):
         if keys.index(key) != i:
             raise ApiError(422, f"observation key {key!r} is given twice", f"obs_keys.{i}")

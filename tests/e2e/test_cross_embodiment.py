@@ -3,8 +3,8 @@ worker process, in both modes (embedded: SQLite and the filesystem broker; distr
 and Redis, skipped when unreachable, failed under CI=true).
 
 lift (Panda-shaped observations, 7-dim actions) learns as the base; then arm6, a 6-joint arm
-recorded without a simulator (empty env_args; LeRobot's `observation.state`), learns as a
-continual stage. lift's served actions stay bit-identical, arm6 serves 6 numbers per step to a
+recorded without a simulator, learns as a continual stage from a LeRobotDataset v3.0 folder (written
+by sdp.data.lerobot, uploaded as a zip: `observation.state`, named actions, no env). lift's served actions stay bit-identical, arm6 serves 6 numbers per step to a
 LeRobot-shaped observation dict, its evaluation is refused with a 409 naming why, and GET
 /continual shows its cells as not evaluable.
 """
@@ -12,6 +12,7 @@ LeRobot-shaped observation dict, its evaluation is refused with a 409 naming why
 from __future__ import annotations
 
 import json
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -19,8 +20,9 @@ import pytest
 import torch
 
 from sdp.client import APIError, Client
+from sdp.data.lerobot import write_lerobot
 from sdp.data.synthetic import OBS_DIMS
-from tests.sdp.embodiment import JOINT_NAMES, JOINTS, STATE_KEY, joint_dataset_bytes
+from tests.sdp.embodiment import JOINT_NAMES, JOINTS, STATE_KEY, joint_demos
 from tests.service.test_dashboard_browser import Served
 from tests.workers.harness import TINY_MODEL, dataset_bytes, make_stack
 
@@ -35,8 +37,8 @@ WORKER_ENV = {
 LIFT_OBS = {k: np.full(d, 0.1 * (i + 1), np.float32) for i, (k, d) in enumerate(OBS_DIMS.items())}
 
 
-def learned(client: Client, task: str, path: Path, mode: str, **kw: object) -> dict:
-    job = client.learn(task, path, mode=mode, steps=40, **kw)  # type: ignore[arg-type]
+def learned(client: Client, task: str, dataset: Path | str, mode: str, **kw: object) -> dict:
+    job = client.learn(task, dataset, mode=mode, steps=40, **kw)  # type: ignore[arg-type]
     done = client.job(job["job_id"], wait=True, poll=0.2, timeout=300)
     assert done["status"] == "succeeded", done
     return done["result"]
@@ -44,9 +46,13 @@ def learned(client: Client, task: str, path: Path, mode: str, **kw: object) -> d
 
 @pytest.mark.parametrize("mode", ["embedded", "distributed"])
 def test_lift_then_a_six_joint_arm(mode: str, tmp_path: Path) -> None:
-    lift_file, arm_file = tmp_path / "lift.hdf5", tmp_path / "arm6.hdf5"
+    lift_file, arm_file = tmp_path / "lift.hdf5", tmp_path / "arm6.zip"
     lift_file.write_bytes(dataset_bytes(0))
-    arm_file.write_bytes(joint_dataset_bytes())
+    folder = write_lerobot(joint_demos(6, 30), tmp_path / "arm6")
+    with zipfile.ZipFile(arm_file, "w") as z:
+        for f in sorted(folder.rglob("*")):
+            if f.is_file():
+                z.write(f, f.relative_to(tmp_path).as_posix())
     with make_stack(mode, tmp_path) as stack:
         stack.start_worker("w", **WORKER_ENV)
         settings = stack.settings.model_copy(update={"queue": stack.queue})
@@ -56,7 +62,11 @@ def test_lift_then_a_six_joint_arm(mode: str, tmp_path: Path) -> None:
             before = client.act("lift", LIFT_OBS, seed=5)
             assert before.shape == (8, 7)
 
-            arm = learned(client, "arm6", arm_file, "continual", obs_keys=[STATE_KEY])
+            up = client.upload_dataset(arm_file)
+            assert (
+                up["action_dim"] == JOINTS and up["env_args"] == {} and up["obs_keys"] == {STATE_KEY: JOINTS}
+            )
+            arm = learned(client, "arm6", up["id"], "continual", obs_keys=[STATE_KEY])
             assert arm["stage"] == "continual" and len(arm["experts"]) == TINY_MODEL["n_new_experts"]
             assert arm["golden_check"]["ok"]
             np.testing.assert_array_equal(client.act("lift", LIFT_OBS, seed=5), before)  # bit for bit

@@ -4,9 +4,7 @@ names it (one low-dim key `observation.state`, no env_args), written as robomimi
 from __future__ import annotations
 
 import io
-import json
 
-import h5py
 import numpy as np
 
 from sdp.data.robomimic import write_demos
@@ -36,17 +34,14 @@ def joint_demos(n_episodes: int = 8, length: int = 40, seed: int = 0) -> DemoSet
                 name=f"demo_{e}",
             )
         )
-    demos = DemoSet(episodes=eps, env_args={})
-    demos.action_names = list(JOINT_NAMES)  # type: ignore[attr-defined]  # as a LeRobot import records them
-    return demos
+    # as a LeRobot import records them (sdp.data.lerobot)
+    lerobot = {"fps": 30, "features": {STATE_KEY: STATE_KEY}}
+    return DemoSet(episodes=eps, env_args={}, action_names=list(JOINT_NAMES), lerobot=lerobot)
 
 
 def joint_dataset_bytes(n_episodes: int = 6, length: int = 30, seed: int = 0) -> bytes:
-    """The demos as robomimic HDF5 with empty env_args, the action names and the LeRobot feature
-    map in data.attrs (as sdp's LeRobot importer writes them)."""
+    """The demos as robomimic HDF5 with empty env_args, and the action names and LeRobot metadata
+    in data.attrs, as `sdp datasets import` writes them."""
     buf = io.BytesIO()
     write_demos(buf, joint_demos(n_episodes, length, seed))
-    with h5py.File(buf, "a") as f:
-        f["data"].attrs["action_names"] = json.dumps(JOINT_NAMES)
-        f["data"].attrs["lerobot"] = json.dumps({"fps": 30, "features": {}})
     return buf.getvalue()

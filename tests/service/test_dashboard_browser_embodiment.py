@@ -43,7 +43,9 @@ def test_not_evaluable_cells_in_a_browser(
     d = browser
     d.get(served.url + "/dashboard")
     wait(d, lambda d: count(d, '[data-chart="matrix"][data-rendered] svg.marks') == 1, what="the matrix")
-    wait(d, lambda d: count(d, '[data-chart="success"][data-rendered] svg.marks') == 1, what="the tasks chart")
+    wait(
+        d, lambda d: count(d, '[data-chart="success"][data-rendered] svg.marks') == 1, what="the tasks chart"
+    )
 
     # rows: after stage 1 (a only), after stage 2 (a, arm6); a is measured in both (the same version)
     assert marks(d, "matrix", "cell") == 2

@@ -133,3 +133,7 @@ def test_learn_a_dataset_without_simulator(
     r = client.post("/tasks/arm6/learn", json=body)
     assert r.status_code == 202, r.text
     assert r.json()["params"]["env"] is None and r.json()["params"]["mode"] == "continual"
+    # without obs_keys, a dataset lacking robomimic's standard set uses every low-dim key it has
+    r = client.post("/tasks/arm7/learn", json={"dataset": ds["id"], "steps": 10})
+    assert r.status_code == 202, r.text
+    assert r.json()["params"]["obs_keys"] == [STATE_KEY]
