@@ -26,6 +26,14 @@ from sdp.usage import compute_usage
 # transfer at 0.62% of the default model, above the 0.5% aim and inside the 2% ceiling.
 TRANSFER_ENCODER_HIDDEN = 64
 
+# A continual stage for a task of another embodiment (its action dim is not the trunk's: it has its
+# own action projections) gets the same residual MLP in its obs encoder: its observations share
+# nothing with what the frozen trunk was trained on. On the 6-joint test task after a lift base
+# (tests/sdp/test_cross_embodiment_loss.py: 600 steps, tiny model, 2 new experts per layer), it took
+# the training loss from 17%, 47% and 8% above a from-scratch model's (seeds 0-2; mean 24%) to 2%,
+# 21% and 21% (mean 15%); a linear encoder twice as wide (128) gave 10%, 29%, -11%.
+OWN_ACTION_ENCODER_HIDDEN = 64
+
 
 @dataclass(frozen=True)
 class StageResult:
@@ -115,7 +123,8 @@ def run_stage(
     the most similar existing task (see sdp/transfer.py), and (`norm_adapters`, default: on for
     transfer only) the task gets its own LayerNorm scales and shifts (see sdp/denoiser.py).
     `encoder_hidden` > 0 adds a residual MLP to the new task's observation encoder (default:
-    TRANSFER_ENCODER_HIDDEN for transfer, none otherwise).
+    TRANSFER_ENCODER_HIDDEN for transfer, OWN_ACTION_ENCODER_HIDDEN for a continual stage of a task
+    whose action dim is not the trunk's, none otherwise).
 
     `on_checkpoint(step, policy)` runs with the EMA weights at every validation point, and with
     `checkpoint_every` > 0 also at step 0 and every that many steps (sdp.train.train).
@@ -126,12 +135,15 @@ def run_stage(
     stage = Stage(stage)
     if norm_adapters is None:
         norm_adapters = stage is Stage.TRANSFER
-    if encoder_hidden is None:
-        encoder_hidden = TRANSFER_ENCODER_HIDDEN if stage is Stage.TRANSFER else 0
     specs, train_sets, val_sets, norms = [], {}, {}, {}
     for name, d in demos.items():
         spec = task_spec_for(name, d, (obs_keys or {}).get(name), (envs or {}).get(name))
-        spec.encoder_hidden, spec.norm_adapters = encoder_hidden, norm_adapters
+        hidden = encoder_hidden
+        if hidden is None:
+            other_arm = stage is Stage.CONTINUAL and spec.action_dim != policy.cfg.action_dim
+            hidden = TRANSFER_ENCODER_HIDDEN if stage is Stage.TRANSFER else 0
+            hidden = OWN_ACTION_ENCODER_HIDDEN if other_arm else hidden
+        spec.encoder_hidden, spec.norm_adapters = hidden, norm_adapters
         tr, va, norm = prepare(spec, d, policy.cfg, train_cfg.val_fraction, train_cfg.seed)
         specs.append(spec)
         train_sets[name], norms[name] = tr, norm

@@ -191,3 +191,19 @@ def test_native_and_training_paths_agree_for_own_projections() -> None:
     torch.testing.assert_close(stepped, full, rtol=1e-4, atol=1e-5)
     if kernels.available("linear"):
         assert kernels.CALLS["linear_rows"] > calls
+
+
+def test_own_projections_are_batch_invariant() -> None:
+    """A request's actions do not depend on the batch it is served in (the server micro-batches)."""
+    policy = base_lift()
+    run_stage(policy, Stage.CONTINUAL, {"arm6": joint_demos(4, 20)}, FAST, obs_keys=OBS_KEYS)
+    obs = golden_observations(policy, "arm6")  # (4, To, D) per key
+    H, Ta = policy.cfg.horizon, policy.cfg.n_action_steps
+    noise = torch.randn(4, H, JOINTS, generator=torch.Generator().manual_seed(1))
+    batched = policy.predict_action(obs, "arm6", noise=noise)
+    assert batched.shape == (4, Ta, JOINTS)
+    for i in range(4):
+        alone = policy.predict_action(
+            {k: v[i : i + 1] for k, v in obs.items()}, "arm6", noise=noise[i : i + 1]
+        )
+        assert torch.equal(alone[0], batched[i])
