@@ -31,7 +31,7 @@ TRANSFER_ENCODER_HIDDEN = 64
 # nothing with what the frozen trunk was trained on. On the 6-joint test task after a lift base
 # (tests/sdp/test_cross_embodiment_loss.py: 600 steps, tiny model, 2 new experts per layer), it took
 # the training loss from 17%, 47% and 8% above a from-scratch model's (seeds 0-2; mean 24%) to 2%,
-# 21% and 21% (mean 15%); a linear encoder twice as wide (128) gave 10%, 29%, -11%.
+# 21% and 21% (mean 15%); an MLP of 128 gave 10%, 29% and -11% (mean 9%, more parameters).
 OWN_ACTION_ENCODER_HIDDEN = 64
 
 
