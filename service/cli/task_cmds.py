@@ -73,10 +73,13 @@ def task_cmd(task: TaskArg, as_json: AsJson = False, url: Url = None, token: Tok
         return
     keys = ", ".join(f"{k} ({d})" for k, d in (t.get("obs_keys") or {}).items())
     pinned = " (pinned: new versions do not move it)" if t.get("pinned") else ""
-    console.print(
-        f"[bold]{t['name']}[/bold] env {t.get('env') or '-'}, serves version {t['version']}{pinned}"
-    )
+    env = t.get("env") or ("- (no simulator: not evaluable)" if t.get("evaluable") is False else "-")
+    console.print(f"[bold]{t['name']}[/bold] env {env}, serves version {t['version']}{pinned}")
     console.print(f"obs keys: {keys}; To={t.get('n_obs_steps')}, Ta={t.get('n_action_steps')}", markup=False)
+    names = t.get("action_names")
+    console.print(
+        f"actions: {t.get('action_dim')} per step" + (f" ({', '.join(names)})" if names else ""), markup=False
+    )
     console.print(params_line(t.get("params") or {}))
     table = Table("version", "stage", "total", "active", "trainable", "created")
     for v in t.get("versions", []):
