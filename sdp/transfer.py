@@ -15,7 +15,8 @@ transfer stage starts from the *source* task:
   the same actions they meant for the source (a range the new demos exceed is widened). A task
   whose action dimension differs from the source's acts through its own action projections
   (sdp/denoiser.py, ActionProjection), which train from their fresh initialisation: its action
-  range stays its own.
+  range stays its own. A source of the same other arm (both with own projections of one dimension)
+  hands over its projections too.
 
 With identical observation keys (e.g. PickPlaceMilk after PickPlaceCan) the new task starts as the
 source's policy; training then only has to learn what differs.
@@ -85,6 +86,8 @@ def warm_start_from(policy: SparseDiffusionPolicy, task: str, source: str) -> No
                 r.weight[:, pos[e]] = s.weight[:, j]
     if new_spec.action_dim == src_spec.action_dim:
         widen_action_range(new_norm, src_norm)
+        if enc.action is not None and src_enc.action is not None:  # the same other arm: its projections
+            enc.action.load_state_dict(src_enc.action.state_dict())
 
 
 @torch.no_grad()

@@ -7,6 +7,7 @@ task's artifacts and bundle under the sha256 check.
 
 from __future__ import annotations
 
+import copy
 import io
 
 import pytest
@@ -28,7 +29,8 @@ from sdp.config import ModelConfig, TaskSpec, TrainConfig
 from sdp.data.synthetic import synthetic_demos
 from sdp.pipeline import PANDA_OSC_ACTION_NAMES, run_stage, task_spec_for
 from sdp.policy import SparseDiffusionPolicy
-from sdp.stages import Stage
+from sdp.stages import Stage, add_task
+from sdp.transfer import pick_source, warm_start_from
 from sdp.usage import golden_actions, golden_observations
 from tests.sdp.embodiment import JOINT_NAMES, JOINTS, STATE_KEY, joint_demos
 
@@ -207,3 +209,20 @@ def test_own_projections_are_batch_invariant() -> None:
             {k: v[i : i + 1] for k, v in obs.items()}, "arm6", noise=noise[i : i + 1]
         )
         assert torch.equal(alone[0], batched[i])
+
+
+def test_transfer_from_the_same_arm_starts_from_its_projections() -> None:
+    policy = base_lift()
+    run_stage(policy, Stage.CONTINUAL, {"arm6": joint_demos(4, 20)}, FAST, obs_keys=OBS_KEYS)
+    spec = task_spec_for("arm6b", joint_demos(4, 20, seed=1), [STATE_KEY])
+    add_task(policy, spec, Stage.TRANSFER, {"arm6b": copy.deepcopy(policy.normalizers["arm6"])})
+    assert pick_source(policy, spec) == "arm6"
+    warm_start_from(policy, "arm6b", "arm6")
+    own, src = policy.denoiser.obs_encoders["arm6b"].action, policy.denoiser.obs_encoders["arm6"].action
+    for k, v in src.state_dict().items():
+        assert torch.equal(own.state_dict()[k], v), k
+    # a 6-dim task never takes a 7-dim source's action range
+    lift_range = policy.normalizers["lift"].action_min.clone()
+    warm_start_from(policy, "arm6b", "lift")
+    assert policy.normalizers["arm6b"].action_min.shape == (JOINTS,)
+    assert torch.equal(policy.normalizers["lift"].action_min, lift_range)
