@@ -112,10 +112,12 @@ def test_cancel_ends_the_job_and_registers_nothing(stack: Stack, base: object) -
 def test_failed_job_leaves_the_registry_as_it_was(stack: Stack, base: object) -> None:
     reg = stack.registry
     snap = registry_snapshot(reg)
-    job_id = stack.learn("e", dataset_bytes(4, action_dim=5), steps=20)  # the model's actions are 7-d
+    # (a 5-dim dataset no longer fails: it gets its own action projections) an env no simulator has,
+    # with a success curve asked for, fails after the stage's expert ids are allocated
+    job_id = stack.learn("e", dataset_bytes(4), steps=20, env="NoSuchEnv", eval_every=10)
     job = stack.wait(job_id)
     assert job.status == "failed"
-    assert "action_dim 5" in job.error and "the model 7" in job.error
+    assert "unknown task 'NoSuchEnv'" in job.error
     assert registry_snapshot(reg) == snap
 
 
