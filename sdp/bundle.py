@@ -4,7 +4,7 @@ A bundle is a zip of `manifest.json` plus one safetensors blob per artifact, nam
 exactly what the service would assemble for the task, runnable without the service:
 
     policy = sdp.load_bundle("lift.sdp.zip")
-    actions = policy(obs_history)  # {key: (To, D)} -> (Ta, Da)
+    actions = policy(obs_history)  # {key: (To, D), camera: (To, H, W, 3) uint8} -> (Ta, Da)
 """
 
 from __future__ import annotations
@@ -50,8 +50,14 @@ class TaskPolicy:
 
     def _batch(self, obs_history: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
         obs = canonicalize_obs(obs_history)
-        keys = self.policy.tasks[self.task].obs_keys
-        return {k: torch.as_tensor(np.asarray(obs[k], dtype=np.float32))[None] for k in keys if k in obs}
+        spec = self.policy.tasks[self.task]
+        out = {
+            k: torch.as_tensor(np.asarray(obs[k], dtype=np.float32))[None] for k in spec.obs_keys if k in obs
+        }
+        for k in spec.cameras:  # (To, H, W, 3) uint8 frames
+            if k in obs:
+                out[k] = torch.as_tensor(np.asarray(obs[k], dtype=np.uint8))[None]
+        return out
 
     def __call__(self, obs_history: dict[str, np.ndarray]) -> np.ndarray:
         gen = torch.Generator().manual_seed(episode_seed(self.episode, self.calls))

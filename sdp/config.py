@@ -9,6 +9,7 @@ from typing import Any
 from sdp.data.types import canonical_obs_key
 
 TASK_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]{0,63}$")
+CROP_FRACTION = 76 / 84  # Diffusion Policy's crop: 76x76 windows of 84x84 frames
 
 
 def _from_dict(cls: Any, data: dict[str, Any]) -> Any:
@@ -27,12 +28,20 @@ class TaskSpec:
     env: str | None = None  # robosuite env name (or short task name), for evaluation
     encoder_hidden: int = 0  # obs encoder: 0 = one linear map; h > 0 adds a residual MLP (Do -> h -> d)
     norm_adapters: bool = False  # own scale and shift after each of the trunk's LayerNorms (see denoiser.py)
+    cameras: list[str] = field(
+        default_factory=list
+    )  # camera keys (`agentview_image`): uint8 (H, W, 3) frames
+    image_size: tuple[int, int] = (84, 84)  # (H, W) of every camera's frames
+    crop_size: tuple[int, int] | None = (
+        None  # (h, w) crop (random in training, centre when acting); None: 76/84
+    )
 
     def __post_init__(self) -> None:
         if not TASK_NAME_RE.match(self.name):
             raise ValueError(f"task name {self.name!r} must match {TASK_NAME_RE.pattern}")
-        if not self.obs_dims:
+        if not self.obs_dims and not self.cameras:
             raise ValueError(f"task {self.name!r} needs at least one observation key")
+        self._check_cameras()
         canon = {}
         for k, d in self.obs_dims.items():
             ck = canonical_obs_key(k)
@@ -47,8 +56,30 @@ class TaskSpec:
         if self.encoder_hidden < 0:
             raise ValueError(f"encoder_hidden must be >= 0, got {self.encoder_hidden}")
 
+    def _check_cameras(self) -> None:
+        self.cameras = [canonical_obs_key(k) for k in self.cameras]
+        if len(set(self.cameras)) != len(self.cameras):
+            raise ValueError(f"cameras repeat: {self.cameras}")
+        both = [k for k in self.cameras if k in self.obs_dims]
+        if both:
+            raise ValueError(f"{both[0]!r} is both a camera and a low-dim observation key")
+        H, W = (int(v) for v in self.image_size)
+        if H < 1 or W < 1:
+            raise ValueError(f"image_size must be positive (H, W), got {tuple(self.image_size)}")
+        self.image_size = (H, W)
+        if not self.cameras:
+            self.crop_size = None
+            return
+        if self.crop_size is None:
+            self.crop_size = (max(1, round(H * CROP_FRACTION)), max(1, round(W * CROP_FRACTION)))
+        h, w = (int(v) for v in self.crop_size)
+        if not (1 <= h <= H and 1 <= w <= W):
+            raise ValueError(f"crop_size {(h, w)} must fit in image_size {(H, W)}")
+        self.crop_size = (h, w)
+
     @property
     def obs_dim(self) -> int:
+        """Low-dim observation numbers per frame (the normalizer's size; cameras are not counted)."""
         return sum(self.obs_dims.values())
 
     @property
@@ -89,6 +120,13 @@ class ModelConfig:
     num_inference_steps: int = 10  # DDIM steps when acting
     beta_schedule: str = "squaredcos_cap_v2"  # the only schedule Diffusion Policy uses for transformers
     clip_sample: bool = True  # clip predicted x0 to [-1, 1]
+    # vision (tasks with cameras; sdp/vision.py)
+    vision_encoder: str = "cnn"  # "cnn": small conv net with GroupNorm (CPU); "resnet18": ResNet-18-GN (GPU)
+    vision_width: int = 32  # "cnn": channels of its first conv (then 2x, 2x)
+    vision_keypoints: int = 32  # spatial-softmax keypoints per camera: 2x that many features per frame
+    vision_shared: bool = (
+        False  # one camera encoder in the trunk for every task: trained at base, then frozen
+    )
 
     def __post_init__(self) -> None:
         positive = ("n_obs_steps", "horizon", "n_action_steps", "action_dim", "n_layer", "n_head", "n_emb")
@@ -116,6 +154,10 @@ class ModelConfig:
             raise ValueError(
                 f"beta_schedule must be 'squaredcos_cap_v2' or 'linear', got {self.beta_schedule!r}"
             )
+        if self.vision_encoder not in ("cnn", "resnet18"):
+            raise ValueError(f"vision_encoder must be 'cnn' or 'resnet18', got {self.vision_encoder!r}")
+        if self.vision_width <= 0 or self.vision_keypoints <= 0:
+            raise ValueError("vision_width and vision_keypoints must be positive")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -16,11 +16,15 @@ from sdp.config import ModelConfig, TaskSpec
 from sdp.kernels import ExpertTable
 from sdp.moe import MoELayer, RoutingRecord
 from sdp.nn import Attention, Linear, SinusoidalPosEmb
+from sdp.vision import CameraEncoder, TaskVision
 
 
 class ObsEncoder(Linear):
     """A task's own input modules: a linear map Do -> d, plus (hidden > 0) a residual MLP, plus
-    (n_norms > 0) norm adapters.
+    (n_norms > 0) norm adapters, plus (`vision`) its cameras' encoders.
+
+    With cameras, Do counts the camera features too: the linear map (and the MLP) see the normalised
+    low-dim keys followed by each camera's keypoint features (sdp/vision.py), frame by frame.
 
     The MLP's output layer starts at zero, so a new encoder with an MLP computes exactly its linear
     part until training moves it (a warm-started transfer begins as its source task). `weight` and
@@ -33,8 +37,17 @@ class ObsEncoder(Linear):
     without them run the shared norms unchanged, so older tasks stay bit-identical.
     """
 
-    def __init__(self, in_features: int, out_features: int, hidden: int = 0, n_norms: int = 0):
+    def __init__(
+        self,
+        in_features: int,
+        out_features: int,
+        hidden: int = 0,
+        n_norms: int = 0,
+        vision: TaskVision | None = None,
+    ):
+        in_features += vision.feature_dim if vision is not None else 0
         super().__init__(in_features, out_features)
+        self.vision = vision
         self.mlp: nn.Sequential | None = None
         if hidden > 0:
             self.mlp = nn.Sequential(Linear(in_features, hidden), nn.Mish(), Linear(hidden, out_features))
@@ -43,7 +56,14 @@ class ObsEncoder(Linear):
         if n_norms > 0:
             self.norms = nn.Parameter(torch.zeros(n_norms, 2, out_features))
 
-    def forward(self, x: Tensor) -> Tensor:
+    def forward(
+        self, x: Tensor, images: dict[str, Tensor] | None = None, shared: CameraEncoder | None = None
+    ) -> Tensor:
+        """x (B, To, Do) normalised low-dim, images {camera: (B, To, H, W, 3) uint8} -> (B, To, d)."""
+        if self.vision is not None:
+            if images is None:
+                raise ValueError(f"this task observes cameras {self.vision.keys}: pass their frames")
+            x = torch.cat([x, self.vision(images, shared)], dim=-1)  # (B, To, Do + n_cam 2K)
         y = super().forward(x)
         return y if self.mlp is None else y + self.mlp(x)
 
@@ -141,6 +161,8 @@ class Denoiser(nn.Module):
         self.drop = nn.Dropout(cfg.p_drop)
         # per task: the observation encoder
         self.obs_encoders = nn.ModuleDict()
+        # vision_shared: one camera encoder for every task, part of the trunk (sdp/vision.py)
+        self.vision = CameraEncoder(cfg) if cfg.vision_shared else None
         # attention masks (True = may attend); not parameters, not saved
         t = torch.arange(H)[:, None]
         self.register_buffer("self_mask", t >= torch.arange(H)[None, :], persistent=False)  # (H, H)
@@ -154,20 +176,26 @@ class Denoiser(nn.Module):
 
     def add_obs_encoder(self, spec: TaskSpec) -> ObsEncoder:
         n_norms = 3 * self.cfg.n_layer + 1 if spec.norm_adapters else 0
-        enc = ObsEncoder(spec.obs_dim, self.cfg.n_emb, spec.encoder_hidden, n_norms)
+        vision = TaskVision(spec, self.cfg) if spec.cameras else None
+        enc = ObsEncoder(spec.obs_dim, self.cfg.n_emb, spec.encoder_hidden, n_norms, vision)
         self.obs_encoders[spec.name] = enc
         return enc
 
     # -- inference: the memory once per chunk, then the steps ----------------------------------------
-    def fixed_tokens(self, obs: Tensor, task: str) -> Tensor:
+    def fixed_tokens(self, obs: Tensor, task: str, images: dict[str, Tensor] | None = None) -> Tensor:
         """The memory tokens after the time token, before cond_encoder: (B, To, d) obs tokens."""
-        return self.obs_encoders[task](obs)
+        return self.obs_encoders[task](obs, images, self.vision)
 
     def task_norms(self, task: str) -> Tensor | None:
         return self.obs_encoders[task].norms
 
     def condition(
-        self, obs: Tensor, task: str, timesteps: list[int], record: RoutingRecord | None = None
+        self,
+        obs: Tensor,
+        task: str,
+        timesteps: list[int],
+        record: RoutingRecord | None = None,
+        images: dict[str, Tensor] | None = None,
     ) -> Condition:
         """What does not depend on the noisy action, for a chunk denoised at `timesteps`.
 
@@ -175,7 +203,7 @@ class Denoiser(nn.Module):
         own, so the obs tokens go through them once per chunk, and the time tokens (which depend on
         the step only, not on the request) once per chunk for all steps.
         """
-        fixed = self.fixed_tokens(obs, task)  # (B, S-1, d)
+        fixed = self.fixed_tokens(obs, task, images)  # (B, S-1, d)
         B = fixed.shape[0]
         fixed = self.cond_encoder(fixed + self.cond_pos_emb[:, 1:])  # (B, S-1, d)
         ts = torch.tensor(timesteps, device=obs.device)
@@ -219,12 +247,14 @@ class Denoiser(nn.Module):
         task: str,
         aux: list[Tensor] | None = None,
         record: RoutingRecord | None = None,
+        images: dict[str, Tensor] | None = None,
     ) -> Tensor:
-        """sample (B, H, Da), timestep (B,), obs (B, To, Do) normalised -> predicted noise (B, H, Da)."""
+        """sample (B, H, Da), timestep (B,), obs (B, To, Do) normalised, images {camera: (B, To, H, W,
+        3) uint8} for a task with cameras -> predicted noise (B, H, Da)."""
         x = self.drop(self.input_emb(sample) + self.pos_emb)  # (B, H, d)
         t_tok = self.time_emb(timestep).unsqueeze(1).to(x.dtype)  # (B, 1, d)
         enc = self.obs_encoders[task]
-        o_tok = enc(obs)  # (B, To, d)
+        o_tok = enc(obs, images, self.vision)  # (B, To, d)
         norms = enc.norms  # (3 n_layer + 1, 2, d) or None
         mem = self.cond_encoder(
             self.drop(torch.cat([t_tok, o_tok], dim=1) + self.cond_pos_emb)

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from sdp.artifacts import StageOutputs, export_stage
 from sdp.config import ModelConfig, TaskSpec, TrainConfig
 from sdp.data.dataset import WindowDataset, split_episodes
-from sdp.data.types import DEFAULT_OBS_KEYS, DatasetError, DemoSet, canonical_obs_key
+from sdp.data.types import DEFAULT_OBS_KEYS, DatasetError, DemoSet, canonical_obs_key, is_image_key
 from sdp.normalizer import Normalizer
 from sdp.policy import SparseDiffusionPolicy
 from sdp.stages import Stage, add_task
@@ -37,16 +37,29 @@ class StageResult:
 def task_spec_for(
     name: str, demos: DemoSet, obs_keys: list[str] | None = None, env: str | None = None
 ) -> TaskSpec:
-    """A TaskSpec from a dataset: the named keys (default robomimic's low-dim set) with their dims."""
+    """A TaskSpec from a dataset: the named keys (default robomimic's low-dim set) with their dims.
+
+    Camera keys (`<camera>_image`) among them become the task's cameras, at the frame size the
+    dataset has (every camera the same size); read the demos with those keys for their frames.
+    """
     dims = demos.obs_dims
     keys = [canonical_obs_key(k) for k in (obs_keys or DEFAULT_OBS_KEYS)]
-    missing = [k for k in keys if k not in dims]
+    cameras = [k for k in keys if is_image_key(k)]
+    keys = [k for k in keys if not is_image_key(k)]
+    missing = [k for k in keys if k not in dims] + [k for k in cameras if k not in demos.image_shapes]
     if missing:
+        have = sorted(dims) + sorted(demos.image_shapes)
+        raise DatasetError(f"the dataset has no observation {missing[0]!r}; it has {have}", field=missing[0])
+    sizes = {demos.image_shapes[k][:2] for k in cameras}
+    if len(sizes) > 1:
         raise DatasetError(
-            f"the dataset has no observation {missing[0]!r}; it has {sorted(dims)}", field=missing[0]
+            f"the cameras {cameras} have different frame sizes {sorted(sizes)}", field=cameras[0]
         )
     env = env or demos.env_args.get("env_name")
-    return TaskSpec(name=name, obs_dims={k: dims[k] for k in keys}, action_dim=demos.action_dim, env=env)
+    extra = {"cameras": cameras, "image_size": sizes.pop()} if cameras else {}
+    return TaskSpec(
+        name=name, obs_dims={k: dims[k] for k in keys}, action_dim=demos.action_dim, env=env, **extra
+    )
 
 
 def prepare(spec: TaskSpec, demos: DemoSet, cfg: ModelConfig, val_fraction: float, seed: int):

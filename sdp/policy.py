@@ -3,6 +3,9 @@
     predict_action(obs: dict[str, Tensor (B, To, D)], task) -> Tensor (B, Ta, Da)
     compute_loss(batch, task) -> (loss, info)
 
+A task with cameras takes each camera key as uint8 frames (B, To, H, W, 3) in the same dict; the
+normalizers see the low-dim keys only (the vision encoder scales the frames, sdp/vision.py).
+
 The policy owns its per-task normalizers; they are saved with it (see sdp/artifacts.py).
 """
 
@@ -80,6 +83,9 @@ class SparseDiffusionPolicy(nn.Module):
         obs = canonicalize_obs(obs)
         To = self.cfg.n_obs_steps
         parts = []
+        if not spec.obs_dims:  # cameras only: an empty low-dim part, sized by the frames
+            B = self.image_tensors(obs, task)[spec.cameras[0]].shape[0]
+            return torch.zeros(B, To, 0, device=self.normalizers[task].obs_scale.device)
         for key, dim in spec.obs_dims.items():
             if key not in obs:
                 raise ObsError(
@@ -96,6 +102,37 @@ class SparseDiffusionPolicy(nn.Module):
         device = self.normalizers[task].obs_scale.device
         return self.normalizers[task].normalize_obs(torch.cat(parts, dim=-1).to(device))
 
+    def image_tensors(self, obs: dict[str, Tensor], task: str) -> dict[str, Tensor] | None:
+        """The task's camera frames, checked: {camera: (B, To, H, W, 3) uint8}; None without cameras."""
+        spec = self._check_task(task)
+        if not spec.cameras:
+            return None
+        obs = canonicalize_obs(obs)
+        To, (H, W) = self.cfg.n_obs_steps, spec.image_size
+        device = self.normalizers[task].obs_scale.device
+        out = {}
+        for key in spec.cameras:
+            if key not in obs:
+                raise ObsError(f"camera key {key!r} is missing (task {task!r} uses {spec.cameras})", key)
+            x = torch.as_tensor(obs[key])
+            if x.dtype != torch.uint8:
+                raise ObsError(f"obs[{key!r}] must be uint8 camera frames, got {x.dtype}", key)
+            if x.dim() != 5 or tuple(x.shape[1:]) != (To, H, W, 3):
+                raise ObsError(
+                    f"obs[{key!r}] must have shape (B, {To}, {H}, {W}, 3), got {tuple(x.shape)}", key
+                )
+            out[key] = x.to(device)
+        if len({x.shape[0] for x in out.values()}) != 1:
+            raise ObsError("camera keys disagree on the batch size", spec.cameras[0])
+        return out
+
+    def inputs(self, obs: dict[str, Tensor], task: str) -> tuple[Tensor, dict[str, Tensor] | None]:
+        """(normalised low-dim (B, To, Do), camera frames or None): what the denoiser takes."""
+        o, images = self.obs_tensor(obs, task), self.image_tensors(obs, task)
+        if images is not None and next(iter(images.values())).shape[0] != o.shape[0]:
+            raise ObsError("camera and low-dim keys disagree on the batch size", self.tasks[task].cameras[0])
+        return o, images
+
     # -- training ---------------------------------------------------------------------------------
     def compute_loss(
         self,
@@ -109,7 +146,7 @@ class SparseDiffusionPolicy(nn.Module):
         L = L_bc - gamma * sum_n I(T; E^n) (only L_bc when `with_mi` is False or there is one task).
         Returns the loss and its parts as floats.
         """
-        obs = self.obs_tensor(batch["obs"], task)  # (B, To, Do)
+        obs, images = self.inputs(batch["obs"], task)  # (B, To, Do), {camera: (B, To, H, W, 3)}
         action = self.normalizers[task].normalize_action(batch["action"].to(obs.device))  # (B, H, Da)
         B = action.shape[0]
         noise = torch.randn(action.shape, generator=generator, device=action.device)
@@ -117,7 +154,7 @@ class SparseDiffusionPolicy(nn.Module):
         noisy = self.schedule.add_noise(action, noise, t)
         want_mi = with_mi and self.cfg.mi_weight > 0 and len(self.tasks) > 1 and bool(self.moe_layers)
         aux: list[Tensor] | None = [] if want_mi else None
-        pred = self.denoiser(noisy, t, obs, task, aux=aux)
+        pred = self.denoiser(noisy, t, obs, task, aux=aux, images=images)
         bc = F.mse_loss(pred.float(), noise)
         info = {"bc": float(bc.detach())}
         if not want_mi:
@@ -155,13 +192,13 @@ class SparseDiffusionPolicy(nn.Module):
         `record` collects per-token routing for every denoising step and layer, in that order.
         """
         cfg = self.cfg
-        o = self.obs_tensor(obs, task)  # (B, To, Do)
+        o, images = self.inputs(obs, task)  # (B, To, Do), {camera: (B, To, H, W, 3)} or None
         B = o.shape[0]
         if noise is None:
             noise = torch.randn((B, cfg.horizon, cfg.action_dim), generator=generator)
         x = noise.to(o.device, torch.float32)  # (B, H, Da)
         steps = self.schedule.ddim_timesteps(cfg.num_inference_steps)
-        cond = self.denoiser.condition(o, task, steps, record)  # the memory, once for all steps
+        cond = self.denoiser.condition(o, task, steps, record, images)  # the memory, once for all steps
         for i, t in enumerate(steps):
             eps = self.denoiser.step(x, i, cond)
             x = self.schedule.ddim_step(eps, t, x, cfg.num_inference_steps)

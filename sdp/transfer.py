@@ -11,6 +11,8 @@ transfer stage starts from the *source* task:
   normaliser so that the same raw observation gives the same embedding; columns of new keys keep
   their fresh initialisation;
 - each layer's router starts from the source's scores for the experts both can choose from;
+- cameras both tasks have (same key, frame and crop size) start from the source's camera encoder
+  and its columns of the linear map (features are not normalised: nothing to rescale);
 - the action normaliser covers the source's action range too, so the frozen head's outputs mean
   the same actions they meant for the source (a range the new demos exceed is widened).
 
@@ -28,8 +30,16 @@ from sdp.policy import SparseDiffusionPolicy
 
 
 def shared_dims(a: TaskSpec, b: TaskSpec) -> int:
-    """Observation dimensions two tasks have in common: keys with the same name and dimension."""
-    return sum(d for k, d in a.obs_dims.items() if b.obs_dims.get(k) == d)
+    """Observation dimensions two tasks have in common: keys with the same name and dimension
+    (a camera counts as one dimension: any shared key beats none)."""
+    return sum(d for k, d in a.obs_dims.items() if b.obs_dims.get(k) == d) + len(shared_cameras(a, b))
+
+
+def shared_cameras(a: TaskSpec, b: TaskSpec) -> list[str]:
+    """Camera keys of `a` that `b` has too, with the same frame and crop size."""
+    if (a.image_size, a.crop_size) != (b.image_size, b.crop_size):
+        return []
+    return [k for k in a.cameras if k in b.cameras]
 
 
 def pick_source(policy: SparseDiffusionPolicy, spec: TaskSpec) -> str | None:
@@ -73,6 +83,7 @@ def warm_start_from(policy: SparseDiffusionPolicy, task: str, source: str) -> No
         enc.weight[ncols] = w
         bias += src_norm.obs_offset[cols] @ src_enc.weight[cols] - new_norm.obs_offset[ncols] @ w
     enc.bias.copy_(bias)
+    _warm_start_cameras(policy, task, source)
     # routers: the source's scores for the experts both can route to
     for layer in policy.moe_layers:
         r, s = layer.routers[task], layer.routers[source]
@@ -81,6 +92,20 @@ def warm_start_from(policy: SparseDiffusionPolicy, task: str, source: str) -> No
             if e in pos:
                 r.weight[:, pos[e]] = s.weight[:, j]
     widen_action_range(new_norm, src_norm)
+
+
+def _warm_start_cameras(policy: SparseDiffusionPolicy, task: str, source: str) -> None:
+    new_spec, src_spec = policy.tasks[task], policy.tasks[source]
+    enc, src_enc = policy.denoiser.obs_encoders[task], policy.denoiser.obs_encoders[source]
+    if enc.vision is None or src_enc.vision is None:
+        return
+    per = enc.vision.feature_dim // len(new_spec.cameras)  # features per camera
+    for key in shared_cameras(new_spec, src_spec):
+        i, j = new_spec.cameras.index(key), src_spec.cameras.index(key)
+        if len(enc.vision.encoders):  # own encoders (not vision_shared)
+            enc.vision.encoders[i].load_state_dict(src_enc.vision.encoders[j].state_dict())
+        n0, s0 = new_spec.obs_dim + i * per, src_spec.obs_dim + j * per
+        enc.weight[n0 : n0 + per] = src_enc.weight[s0 : s0 + per]
 
 
 @torch.no_grad()

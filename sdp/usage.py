@@ -32,12 +32,12 @@ def compute_usage(
     device = next(policy.parameters()).device
     idx = torch.randperm(len(ds), generator=gen)[:n_windows]
     batch = ds.get(idx)
-    obs = policy.obs_tensor({k: v.to(device) for k, v in batch["obs"].items()}, task)
+    obs, images = policy.inputs({k: v.to(device) for k, v in batch["obs"].items()}, task)
     action = policy.normalizers[task].normalize_action(batch["action"].to(device))
     noise = torch.randn(action.shape, generator=gen).to(device)
     t = torch.randint(0, policy.schedule.T, (action.shape[0],), generator=gen).to(device)
     record = RoutingRecord()
-    policy.denoiser(policy.schedule.add_noise(action, noise, t), t, obs, task, record=record)
+    policy.denoiser(policy.schedule.add_noise(action, noise, t), t, obs, task, record=record, images=images)
     out = []
     for layer, probs, choices in zip(policy.moe_layers, record.probs, record.choices):
         router = layer.routers[task]
@@ -52,7 +52,8 @@ def compute_usage(
 
 
 def golden_observations(policy: SparseDiffusionPolicy, task: str) -> dict[str, Tensor]:
-    """Fixed observations inside the task's data range, derived from its normalizer alone."""
+    """Fixed observations inside the task's data range, derived from its normalizer alone; camera
+    frames (B, To, H, W, 3) are fixed uniform noise, one seed per camera."""
     spec = policy.tasks[task]
     norm = policy.normalizers[task]
     To = policy.cfg.n_obs_steps
@@ -63,6 +64,10 @@ def golden_observations(policy: SparseDiffusionPolicy, task: str) -> dict[str, T
     for key, dim in spec.obs_dims.items():
         out[key] = frames[..., i : i + dim].contiguous()
         i += dim
+    for j, key in enumerate(spec.cameras):
+        g = torch.Generator().manual_seed(GOLDEN_SEED + 1 + j)
+        shape = (GOLDEN_BATCH, To, *spec.image_size, 3)
+        out[key] = torch.randint(0, 256, shape, generator=g, dtype=torch.uint8)
     return out
 
 

@@ -38,3 +38,37 @@ def synthetic_demos(
             Episode(obs=obs, actions=act.astype(np.float32), rewards=rew, dones=rew.copy(), name=f"demo_{e}")
         )
     return DemoSet(episodes=eps, env_args={"env_name": f"Synthetic{kind}", "type": 1, "env_kwargs": {}})
+
+
+def synthetic_image_demos(
+    n_episodes: int = 6,
+    length: int = 30,
+    size: int = 32,
+    cameras: tuple[str, ...] = ("agentview_image",),
+    seed: int = 0,
+    action_dim: int = 7,
+) -> DemoSet:
+    """Episodes that need their cameras: a bright square moves across a dark frame, and the actions
+    are a function of where it is, which no low-dim key tells (`robot0_gripper_qpos` is noise).
+
+    Camera c shows the square mirrored c times (each camera its own view of the same scene).
+    """
+    rng = np.random.default_rng(seed)
+    W = np.random.default_rng(20_000).normal(size=(2, action_dim))
+    side = max(2, size // 6)
+    eps = []
+    for e in range(n_episodes):
+        t = np.arange(length)[:, None] / max(1, length - 1)  # (T, 1) in [0, 1]
+        start, end = rng.uniform(0.1, 0.9, size=(1, 2)), rng.uniform(0.1, 0.9, size=(1, 2))
+        pos = start + t * (end - start)  # (T, 2) square centre, fractions of the frame (row, col)
+        act = np.tanh((pos * 2 - 1) @ W).astype(np.float32)  # (T, Da)
+        images = {}
+        for c, key in enumerate(cameras):
+            frames = np.full((length, size, size, 3), 20, np.uint8)
+            p = pos if c % 2 == 0 else pos[:, ::-1]
+            for i, (r, col) in enumerate(np.round(p * (size - side)).astype(int)):
+                frames[i, r : r + side, col : col + side] = (230, 200 - 60 * c, 40 + 60 * c)
+            images[key] = frames
+        obs = {"robot0_gripper_qpos": rng.normal(size=(length, 2)).astype(np.float32)}
+        eps.append(Episode(obs=obs, actions=act, name=f"demo_{e}", images=images))
+    return DemoSet(episodes=eps, env_args={"env_name": "SyntheticImages", "type": 1, "env_kwargs": {}})
