@@ -9,8 +9,9 @@ channel, the expected (x, y) of its softmax over the image, in [-1, 1]. A camera
 the normalised low-dim keys, to its observation tokens.
 
 Trunks (`ModelConfig.vision_encoder`):
-- "cnn" (default): three 3x3 convs (w, 2w, 2w channels; strides 2, 2, 1), robomimic and Diffusion
-  Policy's low-cost choice, about 20 MMAC per 76x76 frame at w=32: sized for CPU training.
+- "cnn" (default): three 3x3 convs (w, 2w, 2w channels, each of stride 2), in the spirit of
+  robomimic's and Diffusion Policy's low-cost encoders; about 12 MMAC and 58k parameters per camera
+  for a 76x76 frame at w = 32: sized for CPU training.
 - "resnet18": ResNet-18 with GroupNorm in place of BatchNorm (Diffusion Policy's encoder), its
   global pooling replaced by the spatial softmax; about 0.2 GMAC per 76x76 frame: for GPUs.
 
@@ -47,11 +48,13 @@ def conv_gn(cin: int, cout: int, k: int, stride: int) -> nn.Sequential:
 
 
 class SmallCNN(nn.Sequential):
-    """Three conv-GroupNorm-ReLU layers: 3 -> w (stride 2) -> 2w (stride 2) -> 2w (stride 1)."""
+    """Three 3x3 conv-GroupNorm-ReLU layers, 3 -> w -> 2w -> 2w channels, each of stride 2 (76x76 in,
+    10x10 keypoint maps out). A last layer of stride 1 (19x19 maps) doubles the MACs; it measured
+    about 30% slower per frame, forward and backward, at w = 32 on the 2-core dev CPU."""
 
     def __init__(self, width: int):
         super().__init__(
-            conv_gn(3, width, 3, 2), conv_gn(width, 2 * width, 3, 2), conv_gn(2 * width, 2 * width, 3, 1)
+            conv_gn(3, width, 3, 2), conv_gn(width, 2 * width, 3, 2), conv_gn(2 * width, 2 * width, 3, 2)
         )
         self.out_channels = 2 * width
 
