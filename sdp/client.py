@@ -7,6 +7,10 @@
     job = sdp.job(job["job_id"], wait=True, progress=print)
     actions = sdp.act("lift", obs_history, seed=0)  # {key: (To, D) or (D,)} -> (Ta, Da)
 
+Camera keys take uint8 frames, (To, H, W, 3) or one frame (H, W, 3): they travel as raw bytes with
+their shape (`{"shape", "data": base64}`, lossless and compact); a string or a list of strings is
+sent as given (base64 PNG or JPEG frames).
+
 Every API error raises `APIError(status, detail, field)`, whose message is one line
 (`422 obs['object']: ...`); a service that cannot be reached raises `ServiceUnreachable`, naming the
 URL. Both are `ClientError`s.
@@ -14,6 +18,7 @@ URL. Both are `ClientError`s.
 
 from __future__ import annotations
 
+import base64
 import contextlib
 import os
 import re
@@ -228,13 +233,14 @@ class Client:
 
     def act(self, task: str, obs_history: Mapping[str, Any], seed: int | None = None) -> np.ndarray:
         """An action chunk (Ta, Da) float32 for the last To observations of each key, oldest first
-        ((To, D) arrays, or single frames (D,)). Keys the task does not use are ignored, so a robot
-        may send its whole observation dict. The same seed and version give the same actions."""
+        ((To, D) arrays, or single frames (D,); camera frames uint8 (To, H, W, 3) or (H, W, 3)). Keys
+        the task does not use are ignored, so a robot may send its whole observation dict. The same
+        seed and version give the same actions."""
         return np.asarray(self.act_full(task, obs_history, seed)["actions"], dtype=np.float32)
 
     def act_full(self, task: str, obs_history: Mapping[str, Any], seed: int | None = None) -> dict[str, Any]:
         """Like `act`, but returns the whole answer: {"task", "version", "seed", "actions"}."""
-        body: dict[str, Any] = {"obs": {k: np.asarray(v).tolist() for k, v in obs_history.items()}}
+        body: dict[str, Any] = {"obs": {k: obs_value(v) for k, v in obs_history.items()}}
         body["seed"] = None if seed is None else int(seed)
         return self._json("POST", f"/policy/{_seg(task)}/act", json=body)
 
@@ -307,6 +313,18 @@ class Client:
             raise
         tmp.replace(path)
         return path
+
+
+def obs_value(value: Any) -> Any:
+    """One observation key as JSON: uint8 camera frames (..., H, W, 3) as raw bytes with their shape,
+    strings (base64 PNG/JPEG frames) and dicts as given, anything else as nested lists."""
+    if isinstance(value, (str, dict)) or (isinstance(value, list) and value and isinstance(value[0], str)):
+        return value
+    arr = np.asarray(value)
+    if arr.dtype == np.uint8 and arr.ndim in (3, 4) and arr.shape[-1] == 3:
+        data = base64.b64encode(np.ascontiguousarray(arr).tobytes()).decode("ascii")
+        return {"shape": list(arr.shape), "data": data}
+    return arr.tolist()
 
 
 def _seg(value: Any) -> str:

@@ -233,6 +233,12 @@ class TaskDetail(BaseModel):
     obs_keys: dict[str, int] = Field(
         description="Observation keys /act needs, with their dims.", examples=[OBS_KEYS_EXAMPLE]
     )
+    cameras: dict[str, list[int]] = Field(
+        default_factory=dict,
+        description="Camera keys /act needs, with their frame size [H, W] (RGB uint8); empty for a "
+        "state-only task.",
+        examples=[{"agentview_image": [84, 84]}],
+    )
     action_dim: int = Field(description="Action dimension.", examples=[7])
     n_obs_steps: int | None = Field(description="To: frames of history /act takes per key.", examples=[2])
     n_action_steps: int | None = Field(description="Ta: actions /act returns.", examples=[8])
@@ -321,7 +327,9 @@ class ActRequest(JsonTyped):
         min_length=1,
         description="Observation history: key -> the last To frames, oldest first ([[...], ...]), or a single frame "
         "([...], repeated To times as at an episode's start). Keys the task does not use are ignored; "
-        "`object-state` is accepted for `object`.",
+        "`object-state` is accepted for `object`. A camera key (e.g. `agentview_image`) holds base64 PNG or "
+        'JPEG frames (a string, or a list of To strings), raw uint8 `{"shape": [To, H, W, 3], "data": '
+        "base64 bytes}`, or nested uint8 arrays (To, H, W, 3); frames are the task's size, RGB.",
         examples=[
             {
                 "object": [[0.0] * 10, [0.0] * 10],

@@ -44,6 +44,7 @@ from sdp.artifacts import ArtifactIntegrityError
 from sdp.config import TaskSpec
 from sdp.data.types import canonicalize_obs
 from sdp.policy import ObsError, SparseDiffusionPolicy
+from service.frames import decode_camera
 from service.metrics import Metrics
 from service.outages import RETRY_AFTER_S, RegistryUnavailable, first_line, is_db_outage
 from service.registry import Registry
@@ -54,8 +55,9 @@ ALIAS_READ_TIMEOUT_S = 2.0  # an alias read slower than this is an outage: cache
 
 
 def prepare_obs(spec: TaskSpec, n_obs_steps: int, obs: dict[str, Any]) -> dict[str, torch.Tensor]:
-    """JSON observations -> {key: (1, To, D) float32}. Keys the task does not use are ignored;
-    `object-state` is `object`; a single frame is repeated To times. ObsError names the field."""
+    """JSON observations -> {key: (1, To, D) float32, camera: (1, To, H, W, 3) uint8}. Keys the task
+    does not use are ignored; `object-state` is `object`; a single frame is repeated To times; camera
+    frames come as service.frames decodes them. ObsError names the field."""
     canon = canonicalize_obs(obs)
     To = n_obs_steps
     out = {}
@@ -87,6 +89,15 @@ def prepare_obs(spec: TaskSpec, n_obs_steps: int, obs: dict[str, Any]) -> dict[s
         if not np.isfinite(arr).all():
             raise ObsError(f"obs[{key!r}] contains NaN or inf (or a number too large for float32)", where)
         out[key] = torch.from_numpy(np.ascontiguousarray(arr))[None]  # (1, To, D)
+    for key in spec.cameras:
+        if key not in canon:
+            raise ObsError(
+                f"camera key {key!r} is missing: task {spec.name!r} observes cameras {spec.cameras}, "
+                f"frames of {spec.image_size[0]}x{spec.image_size[1]} RGB",
+                f"obs.{key}",
+            )
+        frames = decode_camera(canon[key], key, To, spec.image_size)  # (To, H, W, 3) uint8
+        out[key] = torch.from_numpy(frames)[None]  # (1, To, H, W, 3)
     return out
 
 

@@ -27,8 +27,10 @@ async def act(
 ) -> dict[str, Any]:
     """`obs` maps each of the task's keys to its last To frames, oldest first (a single frame is
     repeated). Returns Ta actions. The same seed and the same version give the same actions, whether
-    or not the request was batched with others. 404: unknown task. 422: a missing key, wrong dims,
-    wrong history length, or NaN/inf, with `field` naming the key. 500: a stored artifact of this
+    or not the request was batched with others. Camera keys hold frames: base64 PNG or JPEG, raw
+    uint8 with a shape, or nested uint8 arrays (service/frames.py). 404: unknown task. 422: a missing
+    key, wrong dims, wrong history length, or NaN/inf; a missing camera, an undecodable image, or a
+    frame of the wrong size or channel count; with `field` naming the key. 500: a stored artifact of this
     task failed its integrity check (`artifact` names it); other tasks still serve. 413: a body over
     SDP_MAX_ACT_BODY_KB. 503: the database is down and this task is not in this server's policy
     cache (a cached task keeps being served, at the version it last read)."""

@@ -114,6 +114,7 @@ class ViewsMixin(RegistryBase):
                 "name": name,
                 "env": rv.spec.get("env", task.env),
                 "obs_keys": dict(rv.spec["obs_dims"]),
+                "cameras": {k: list(rv.spec.get("image_size", ())) for k in rv.spec.get("cameras", [])},
                 "action_dim": rv.spec["action_dim"],
                 "n_obs_steps": cfg.get("n_obs_steps"),
                 "n_action_steps": cfg.get("n_action_steps"),
