@@ -21,10 +21,11 @@ import torch
 
 from sdp.artifacts import Artifact, TaskArtifacts, build_policy, task_expert_ids
 from sdp.config import ModelConfig, TaskSpec
-from sdp.data.types import canonicalize_obs
+from sdp.data.types import camera_of, canonicalize_obs
 from sdp.moe import RoutingRecord
 from sdp.policy import SparseDiffusionPolicy
 from sdp.seeding import episode_seed
+from sdp.sim.cameras import Cameras
 
 BUNDLE_FORMAT = "sdp-bundle/1"
 
@@ -42,6 +43,15 @@ class TaskPolicy:
         self.policy, self.task, self.seed = policy, task, seed
         self.n_obs_steps = policy.cfg.n_obs_steps
         self.reset()
+
+    @property
+    def cameras(self) -> Cameras | None:
+        """The cameras the evaluator renders for this task (sdp.sim.evaluate), at its frame size with
+        sdp's default render options (those `sdp demos generate --cameras` records); None: none."""
+        spec = self.policy.tasks[self.task]
+        if not spec.cameras:
+            return None
+        return Cameras(tuple(camera_of(k) for k in spec.cameras), *spec.image_size)
 
     def reset(self, seed: int | None = None) -> None:
         """Start an episode (seed: the episode's seed; default: the policy's own)."""

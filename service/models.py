@@ -97,6 +97,8 @@ class Dataset(Base):
     obs_dims: Mapped[dict[str, Any]] = mapped_column(JSON)
     action_dim: Mapped[int] = mapped_column(Integer)
     env_args: Mapped[dict[str, Any]] = mapped_column(JSON)
+    # camera key -> [H, W, 3] of its frames; NULL for rows from before migration 0005 (no cameras)
+    image_shapes: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
     data: Mapped[bytes | None] = mapped_column(LargeBinary, deferred=True)
     stored_in: Mapped[str] = mapped_column(String(16), default="database", server_default="database")
     created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)

@@ -74,6 +74,11 @@ class DatasetOut(BaseModel):
     obs_keys: dict[str, int] = Field(
         description="Low-dim observation keys and their dims.", examples=[OBS_KEYS_EXAMPLE]
     )
+    image_shapes: dict[str, list[int]] = Field(
+        default_factory=dict,
+        description="Camera keys and their frames' [H, W, 3] (uint8): name them in `obs_keys` to learn from them.",
+        examples=[{"agentview_image": [84, 84, 3]}],
+    )
     action_dim: int = Field(description="Action dimension.", examples=[7])
     env_args: dict[str, Any] = Field(
         description="robomimic env_args of the file (env name, kwargs).",
@@ -112,7 +117,8 @@ class LearnRequest(Request):
         min_length=1,
         max_length=64,
         description="Observation keys to use; null: object, robot0_eef_pos, robot0_eef_quat, robot0_gripper_qpos. "
-        "`object-state` is accepted for `object`.",
+        "`object-state` is accepted for `object`. Camera keys of the dataset (its `image_shapes`, e.g. "
+        "`agentview_image`) give the task a vision encoder per camera (sdp/vision.py).",
         examples=[["object", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos"]],
     )
     steps: int | None = Field(

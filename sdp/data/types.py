@@ -31,6 +31,11 @@ def image_key(camera: str) -> str:
     return camera + IMAGE_SUFFIX
 
 
+def camera_of(key: str) -> str:
+    """The camera of an observation key of frames: `agentview_image` -> `agentview`."""
+    return key[: -len(IMAGE_SUFFIX)] if is_image_key(key) else key
+
+
 def canonical_obs_key(key: str) -> str:
     """Map an observation key to its canonical name (`object-state` -> `object`)."""
     return OBS_KEY_ALIASES.get(key, key)

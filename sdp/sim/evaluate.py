@@ -29,6 +29,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from sdp.data.types import is_image_key
 from sdp.seeding import episode_seed
 from sdp.sim.envs import SimEnv, make_env, sim_task
 from sdp.sim.stats import wilson_interval
@@ -47,6 +48,8 @@ class Policy(Protocol):
       evaluator passes the episode's seed, so that a stochastic policy can be made deterministic per
       episode however episodes are spread over processes.
     - `n_obs_steps` (optional attribute, default 2): To, how many frames of history to keep.
+    - `cameras` (optional attribute, sdp.sim.cameras.Cameras or None): cameras to render; their
+      frames join the history as `<camera>_image`, uint8 (To, H, W, 3).
     - `trace(obs_history) -> dict` (optional): called right after each policy call in episode
       `trace_episode`; its JSON-able results are stored with the env step index (e.g. router scores
       per expert, which the dashboard plots).
@@ -206,7 +209,8 @@ class _Runner:
     def __init__(self, job: _Job, policy: Policy):
         self.job = job
         self.policy = policy
-        self.env: SimEnv = make_env(job.task, job.seed)
+        # a policy that observes cameras names them (sdp.bundle.TaskPolicy.cameras): they are rendered
+        self.env: SimEnv = make_env(job.task, job.seed, cameras=getattr(policy, "cameras", None))
         self.n_obs = int(getattr(policy, "n_obs_steps", 2) or 1)
         reset = getattr(policy, "reset", None)
         self._reset = reset if callable(reset) else None
@@ -223,7 +227,7 @@ class _Runner:
             self._reset(seed=ep_seed)  # type: ignore[misc]
         elif self._reset is not None:
             self._reset()
-        history = {k: deque([_f32(v)] * self.n_obs, maxlen=self.n_obs) for k, v in obs.items()}
+        history = {k: deque([_frame(k, v)] * self.n_obs, maxlen=self.n_obs) for k, v in obs.items()}
         tracing = self._trace is not None and index == job.trace_episode
         trace: list[dict[str, Any]] | None = [] if tracing else None
         recording = job.video_path is not None and index == job.video_episode
@@ -243,7 +247,7 @@ class _Runner:
                 obs, _, success = env.step(action)
                 steps += 1
                 for k, v in obs.items():
-                    history[k].append(_f32(v))
+                    history[k].append(_frame(k, v))
                 if recorder:
                     recorder.capture()
                 if success or steps >= job.max_steps:
@@ -255,6 +259,11 @@ class _Runner:
 
 def _f32(v: np.ndarray) -> np.ndarray:
     return np.asarray(v, dtype=np.float32).reshape(-1)
+
+
+def _frame(key: str, v: np.ndarray) -> np.ndarray:
+    """One observation for the history: camera frames stay uint8 (H, W, 3), the rest float32 (D,)."""
+    return np.asarray(v, dtype=np.uint8) if is_image_key(key) else _f32(v)
 
 
 def _jsonable(x: Any) -> Any:

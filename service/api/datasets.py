@@ -57,6 +57,7 @@ def dataset_out(d: DatasetInfo) -> DatasetOut:
         n_demos=d.n_demos,
         n_samples=d.n_samples,
         obs_keys=d.obs_dims,
+        image_shapes=d.image_shapes,
         action_dim=d.action_dim,
         env_args=d.env_args,
         filename=d.filename,

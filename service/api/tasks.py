@@ -120,12 +120,16 @@ def learn(
     for i, key in enumerate(keys):
         if keys.index(key) != i:
             raise ApiError(422, f"observation key {key!r} is given twice", f"obs_keys.{i}")
-        if key not in dataset.obs_dims:
+        if key not in dataset.obs_dims and key not in dataset.image_shapes:
+            have = sorted(dataset.obs_dims) + sorted(dataset.image_shapes)
             raise ApiError(
                 422,
-                f"observation key {key!r} is not in the dataset; it has {sorted(dataset.obs_dims)}",
+                f"observation key {key!r} is not in the dataset; it has {have}",
                 f"obs_keys.{i}" if body.obs_keys else "obs_keys",
             )
+    sizes = {tuple(dataset.image_shapes[k][:2]) for k in keys if k in dataset.image_shapes}
+    if len(sizes) > 1:  # a task's cameras share one frame size (sdp.config.TaskSpec.image_size)
+        raise ApiError(422, f"the cameras in obs_keys have different frame sizes {sorted(sizes)}", "obs_keys")
     mode = registry.resolve_mode(body.mode)
     if mode != "base":
         cfg = registry.trunk_config() or {}

@@ -40,6 +40,7 @@ def dataset_info(d: Dataset) -> DatasetInfo:
         action_dim=d.action_dim,
         env_args=dict(d.env_args or {}),
         created_at=d.created_at,
+        image_shapes={k: [int(x) for x in v] for k, v in (d.image_shapes or {}).items()},
     )
 
 
@@ -102,6 +103,9 @@ class DatasetsMixin(RegistryBase):
             obs_dims={str(k): int(v) for k, v in summary["obs_dims"].items()},
             action_dim=int(summary["action_dim"]),
             env_args=dict(summary["env_args"] or {}),
+            image_shapes={
+                str(k): [int(x) for x in v] for k, v in (summary.get("image_shapes") or {}).items()
+            },
             data=data,
             stored_in=where,
         )

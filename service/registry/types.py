@@ -102,6 +102,7 @@ class DatasetInfo:
     action_dim: int
     env_args: dict[str, Any]
     created_at: datetime
+    image_shapes: dict[str, list[int]] = field(default_factory=dict)  # camera key -> [H, W, 3]
 
 
 @dataclass(frozen=True)

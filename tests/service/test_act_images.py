@@ -18,6 +18,7 @@ from sdp.artifacts import export_stage
 from sdp.client import obs_value
 from sdp.config import ModelConfig, TaskSpec, TrainConfig
 from sdp.data.dataset import WindowDataset
+from sdp.data.robomimic import write_demos
 from sdp.data.synthetic import synthetic_image_demos
 from sdp.normalizer import Normalizer
 from sdp.stages import Stage, add_task
@@ -183,3 +184,24 @@ def test_batched_image_requests_equal_unbatched(cam_registry: Registry, settings
             t.join()
         assert results == alone
         assert app.state.server.get("cam", 1).batcher.largest_batch > 1
+
+
+def test_image_datasets_list_their_cameras_and_learn_takes_them(
+    client: TestClient, registry: Registry
+) -> None:
+    buf = io.BytesIO()
+    write_demos(buf, synthetic_image_demos(n_episodes=2, length=8, size=SIZE, cameras=tuple(CAMS)))
+    r = client.post("/datasets", files={"file": ("cams.hdf5", buf.getvalue(), "application/x-hdf5")})
+    assert r.status_code == 200, r.text
+    info = r.json()
+    assert info["image_shapes"] == {k: [SIZE, SIZE, 3] for k in CAMS}
+    assert info["obs_keys"] == {"robot0_gripper_qpos": 2}  # low-dim keys only, as before
+    learn = {"dataset": info["id"], "obs_keys": ["robot0_gripper_qpos", *CAMS], "steps": 5}
+    r = client.post("/tasks/cam/learn", json=learn)
+    assert r.status_code == 202, r.text
+    assert registry.get_job(r.json()["job_id"]).params["obs_keys"] == ["robot0_gripper_qpos", *CAMS]
+    r = client.post(
+        "/tasks/cam2/learn", json={**learn, "obs_keys": ["robot0_gripper_qpos", "sideview_image"]}
+    )
+    assert r.status_code == 422 and r.json()["field"] == "obs_keys.1"
+    assert "agentview_image" in r.json()["detail"]  # the dataset's cameras are listed

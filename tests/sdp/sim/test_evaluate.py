@@ -123,3 +123,35 @@ def test_video_of_one_episode(tmp_path):
     # recording does not change the rollout
     plain = evaluate(ChunkPolicy(), task="lift", episodes=2, max_steps=6)
     assert [e.steps for e in plain.episodes] == [e.steps for e in res.episodes]
+
+
+def test_an_image_policy_is_evaluated_with_its_cameras():
+    """A TaskPolicy of a camera task makes the evaluator render its cameras at its frame size, and
+    the history holds uint8 frames (To, H, W, 3) beside the low-dim keys."""
+    from sdp.bundle import TaskPolicy
+    from sdp.config import ModelConfig, TaskSpec
+    from sdp.normalizer import Normalizer
+    from sdp.policy import SparseDiffusionPolicy
+    from sdp.stages import Stage, add_task
+
+    cams = ["agentview_image", "robot0_eye_in_hand_image"]
+    cfg = ModelConfig(
+        n_layer=1, n_emb=32, n_head=2, expert_hidden=32, n_experts=2, vision_width=4, vision_keypoints=4
+    )
+    spec = TaskSpec("lift", {"robot0_eef_pos": 3}, cameras=cams, image_size=(24, 32), env="lift")
+    policy = SparseDiffusionPolicy(cfg)
+    add_task(policy, spec, Stage.BASE, {"lift": Normalizer(3, 7)})
+    seen = []
+
+    class Watching(TaskPolicy):
+        def __call__(self, obs_history):
+            seen.append({k: (v.dtype, v.shape) for k, v in obs_history.items()})
+            return super().__call__(obs_history)
+
+    tp = Watching(policy.eval(), "lift")
+    assert tp.cameras is not None and tp.cameras.names == ("agentview", "robot0_eye_in_hand")
+    res = evaluate(tp, task="lift", episodes=1, max_steps=9, trace_episode=None)
+    assert res.n_episodes == 1 and len(seen) == 2  # 9 steps in chunks of Ta = 8
+    for k in cams:
+        assert seen[0][k] == (np.uint8, (2, 24, 32, 3))
+    assert seen[0]["robot0_eef_pos"] == (np.float32, (2, 3))
