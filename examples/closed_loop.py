@@ -7,6 +7,8 @@ exactly as the service's evaluate job does (`sdp.sim.evaluate`). Episode i uses 
 seed, `episode_seed(seed, i)`, in an env built with construction seed `seed`, so the success rate
 printed here estimates the same quantity as `sdp evaluate TASK --seed SEED` on the same placements.
 (The diffusion noise differs: here each /act call is seeded from (episode seed, call index).)
+A task that observes cameras (`cameras` in GET /tasks/{name}) gets their frames too: the env renders
+them at the task's frame size (sdp.sim.cameras), and the client sends them as raw uint8 frames.
 
     sdp serve &                                    # a service with a trained `lift`
     python examples/closed_loop.py --task lift --episodes 10
@@ -26,8 +28,9 @@ from collections import deque
 import numpy as np
 
 from sdp.client import Client, ClientError
-from sdp.data.types import canonical_obs_key
+from sdp.data.types import camera_of, canonical_obs_key, is_image_key
 from sdp.seeding import episode_seed
+from sdp.sim.cameras import Cameras
 from sdp.sim.envs import make_env, sim_task
 from sdp.sim.stats import wilson_interval
 
@@ -70,6 +73,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
+def frame(key: str, value: np.ndarray) -> np.ndarray:
+    """A camera frame stays uint8 (H, W, 3); any other key is float32 (D,)."""
+    return np.asarray(value, np.uint8) if is_image_key(key) else np.asarray(value, np.float32)
+
+
 def run_episode(
     client: Client,
     task: str,
@@ -84,7 +92,7 @@ def run_episode(
     obs = env.reset(ep_seed)
     obs = {canonical_obs_key(k): v for k, v in obs.items()}
     # at an episode's start the first frame stands for the whole history, as in the evaluator
-    history = {k: deque([np.asarray(obs[k], np.float32)] * n_obs, maxlen=n_obs) for k in keys}
+    history = {k: deque([frame(k, obs[k])] * n_obs, maxlen=n_obs) for k in keys}
     steps, success, call = 0, False, 0
     while steps < max_steps and not success:
         frames = {k: np.stack(history[k]) for k in keys}  # key -> (To, D)
@@ -96,7 +104,7 @@ def run_episode(
             obs, _, success = env.step(action)
             steps += 1
             for k in keys:
-                history[k].append(np.asarray(obs[k], np.float32))
+                history[k].append(frame(k, obs[k]))
             if success or steps >= max_steps:
                 break
     return success, steps
@@ -122,7 +130,8 @@ def main(argv: list[str] | None = None) -> int:
                 file=sys.stderr,
             )
             return 1
-        keys = [canonical_obs_key(k) for k in info["obs_keys"]]
+        cameras = info.get("cameras") or {}  # camera key -> [H, W]
+        keys = [canonical_obs_key(k) for k in info["obs_keys"]] + list(cameras)
         n_obs = int(info.get("n_obs_steps") or 2)
         max_steps = int(args.max_steps or spec.max_steps)
         if not args.quiet:
@@ -130,7 +139,11 @@ def main(argv: list[str] | None = None) -> int:
                 f"{args.task} v{info['version']} on {spec.env_name} via {client.url}: "
                 f"To={n_obs}, Ta={info.get('n_action_steps')}, keys {', '.join(keys)}"
             )
-        env = make_env(spec.name, args.seed)  # construction seed, as the evaluator builds it
+        cams = None
+        if cameras:  # the task's cameras at its frame size (all of a task's cameras share one)
+            h, w = next(iter(cameras.values()))
+            cams = Cameras(tuple(camera_of(k) for k in cameras), int(h), int(w))
+        env = make_env(spec.name, args.seed, cameras=cams)  # construction seed, as the evaluator's
         latencies: list[float] = []
         successes = 0
         try:
