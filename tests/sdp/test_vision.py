@@ -269,3 +269,27 @@ def test_artifacts_and_bundle_round_trip(vis_cfg: ModelConfig, tmp_path) -> None
     flipped[-1] ^= 1
     with pytest.raises(ArtifactIntegrityError):
         load(Artifact(enc.kind, bytes(flipped), enc.meta, enc.sha256))
+
+
+def test_transfer_warm_start_copies_the_source_cameras(vis_cfg: ModelConfig) -> None:
+    from sdp.transfer import pick_source, warm_start_from
+
+    policy = SparseDiffusionPolicy(vis_cfg)
+    spec, ds, norm = image_task("a", vis_cfg)
+    add_task(policy, spec, Stage.BASE, {"a": norm})
+    train(policy, {"a": ds}, FAST)
+    twin = TaskSpec("b", dict(spec.obs_dims), cameras=list(CAMS), image_size=(32, 32), encoder_hidden=8)
+    add_task(policy, twin, Stage.TRANSFER, {"b": Normalizer.fit(*ds.frames())})
+    assert pick_source(policy, policy.tasks["b"]) == "a"
+    warm_start_from(policy, "b", "a")
+    src, new = policy.denoiser.obs_encoders["a"], policy.denoiser.obs_encoders["b"]
+    for i in range(len(CAMS)):
+        for (k, v), w in zip(
+            src.vision.encoders[i].state_dict().items(), new.vision.encoders[i].state_dict().values()
+        ):
+            assert torch.equal(v, w), k
+    policy.eval()
+    obs = obs_for(policy, "a")
+    a = policy.predict_action(obs, "a", generator=torch.Generator().manual_seed(0))
+    b = policy.predict_action(obs, "b", generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(a, b)  # the twin starts as its source's policy
