@@ -35,7 +35,15 @@ DEFAULT_TIMEOUT_S = 60.0  # per request; an upload of a large dataset gets `uplo
 TERMINAL_STATUSES = ("succeeded", "failed", "cancelled")
 _SHA256 = re.compile(r"^[0-9a-f]{64}$")
 
-__all__ = ["DEFAULT_URL", "APIError", "Client", "ClientError", "ServiceUnreachable", "TERMINAL_STATUSES"]
+__all__ = [
+    "DEFAULT_URL",
+    "APIError",
+    "Client",
+    "ClientError",
+    "ServiceUnreachable",
+    "TERMINAL_STATUSES",
+    "wire_obs",
+]
 
 
 class ClientError(Exception):
@@ -235,12 +243,17 @@ class Client:
         """An action chunk (Ta, Da) float32 for the last To observations of each key, oldest first
         ((To, D) arrays, or single frames (D,); camera frames uint8 (To, H, W, 3) or (H, W, 3)). Keys
         the task does not use are ignored, so a robot may send its whole observation dict. The same
-        seed and version give the same actions."""
+        seed and version give the same actions.
+
+        A LeRobot robot observation works as it is (`wire_obs`): numpy arrays or torch tensors
+        under `observation.state` and `observation.images.<cam>`, e.g. the frame
+        `lerobot.datasets.utils.build_dataset_frame` makes; Da is the task's `action_dim`, its
+        dimensions named by GET /tasks/{name}'s `action_names`."""
         return np.asarray(self.act_full(task, obs_history, seed)["actions"], dtype=np.float32)
 
     def act_full(self, task: str, obs_history: Mapping[str, Any], seed: int | None = None) -> dict[str, Any]:
         """Like `act`, but returns the whole answer: {"task", "version", "seed", "actions"}."""
-        body: dict[str, Any] = {"obs": {k: obs_value(v) for k, v in obs_history.items()}}
+        body: dict[str, Any] = {"obs": wire_obs(obs_history)}
         body["seed"] = None if seed is None else int(seed)
         return self._json("POST", f"/policy/{_seg(task)}/act", json=body)
 
@@ -315,12 +328,68 @@ class Client:
         return path
 
 
+LEROBOT_IMAGE_PREFIX = "observation.images."  # LeRobot's camera features: observation.images.<cam>
+
+
+def wire_obs(obs: Mapping[str, Any]) -> dict[str, Any]:
+    """An observation dict as /act's JSON takes it.
+
+    - Values may be numpy arrays, torch tensors (any device; converted without importing torch),
+      or nested lists. Strings (LeRobot's `task` instruction) are left out.
+    - `observation.state` and other low-dim keys go under their own names, as a task imported from
+      a LeRobotDataset observes them.
+    - A camera `observation.images.<cam>` goes as `<cam>_image`, the task's image key (the
+      importer's names), as uint8 (H, W, 3) frames: a channel-first frame (3, H, W) is transposed,
+      and a float frame in [0, 1] (a LeRobot policy's input) is scaled to 0..255.
+    - uint8 camera frames (..., H, W, 3) travel as raw bytes with their shape (`obs_value`); a
+      `<cam>_image` key that holds base64 PNG/JPEG strings or a raw {shape, data} goes as given.
+    """
+    out: dict[str, Any] = {}
+    for key, value in obs.items():
+        if key.endswith("_image") and _encoded(value):  # PNG/JPEG base64 or raw {shape, data}: as given
+            out[key] = value
+            continue
+        if isinstance(value, (str, bytes)):
+            continue
+        arr = _numpy(value)
+        if key.startswith(LEROBOT_IMAGE_PREFIX):
+            out[key[len(LEROBOT_IMAGE_PREFIX) :] + "_image"] = obs_value(_frames(arr))
+        else:
+            out[key] = obs_value(arr)
+    return out
+
+
+def _encoded(value: Any) -> bool:
+    """Camera frames already in a wire form: a base64 string, a list of them, or {shape, data}."""
+    if isinstance(value, (str, dict)):
+        return True
+    return isinstance(value, list) and bool(value) and all(isinstance(v, str) for v in value)
+
+
+def _numpy(value: Any) -> np.ndarray:
+    if hasattr(value, "detach") and hasattr(value, "cpu"):  # a torch tensor, without importing torch
+        value = value.detach().cpu().numpy()
+    return np.asarray(value)
+
+
+def _frames(arr: np.ndarray) -> np.ndarray:
+    """Camera frames (..., H, W, 3) uint8 from (..., H, W, 3) or (..., 3, H, W), uint8 or [0, 1] floats."""
+    if arr.ndim >= 3 and arr.shape[-3] == 3 and arr.shape[-1] != 3:
+        arr = np.moveaxis(arr, -3, -1)
+    if arr.dtype != np.uint8:
+        arr = np.asarray(arr, dtype=np.float64)
+        if arr.size and float(np.nanmax(arr)) <= 1.0:
+            arr = arr * 255.0
+        arr = np.clip(np.rint(np.nan_to_num(arr)), 0, 255).astype(np.uint8)
+    return arr
+
+
 def obs_value(value: Any) -> Any:
     """One observation key as JSON: uint8 camera frames (..., H, W, 3) as raw bytes with their shape,
-    strings (base64 PNG/JPEG frames) and dicts as given, anything else as nested lists."""
-    if isinstance(value, (str, dict)) or (isinstance(value, list) and value and isinstance(value[0], str)):
+    frames already encoded (base64 strings, {shape, data}) as given, anything else as nested lists."""
+    if _encoded(value):
         return value
-    arr = np.asarray(value)
+    arr = _numpy(value)
     if arr.dtype == np.uint8 and arr.ndim in (3, 4) and arr.shape[-1] == 3:
         data = base64.b64encode(np.ascontiguousarray(arr).tobytes()).decode("ascii")
         return {"shape": list(arr.shape), "data": data}

@@ -34,6 +34,30 @@ class StageResult:
     plan_expert_ids: list[int]
 
 
+# robosuite's Panda with the OSC_POSE arm controller (sdp/sim/envs.py): a position delta, an
+# axis-angle rotation delta (both in the base frame) and the gripper command.
+PANDA_OSC_ACTION_NAMES = (
+    "delta_x",
+    "delta_y",
+    "delta_z",
+    "delta_rot_x",
+    "delta_rot_y",
+    "delta_rot_z",
+    "gripper",
+)
+
+
+def action_names_for(demos: DemoSet, env: str | None) -> list[str] | None:
+    """The dataset's own action names (a LeRobot import records them), else the Panda OSC names for
+    a 7-dim dataset of a robosuite env, else None."""
+    names = getattr(demos, "action_names", None)
+    if names and len(names) == demos.action_dim:
+        return [str(n) for n in names]
+    if env and demos.action_dim == len(PANDA_OSC_ACTION_NAMES):
+        return list(PANDA_OSC_ACTION_NAMES)
+    return None
+
+
 def task_spec_for(
     name: str, demos: DemoSet, obs_keys: list[str] | None = None, env: str | None = None
 ) -> TaskSpec:
@@ -41,7 +65,8 @@ def task_spec_for(
 
     Camera keys (`<camera>_image`) among them become the task's cameras, at the frame size the
     dataset has (every camera the same size); read the demos with those keys for their frames.
-    """
+    `env` None and no `env_name` in the file: a task with no simulator (it learns and serves, and
+    cannot be evaluated)."""
     dims = demos.obs_dims
     keys = [canonical_obs_key(k) for k in (obs_keys or DEFAULT_OBS_KEYS)]
     cameras = [k for k in keys if is_image_key(k)]
@@ -55,10 +80,15 @@ def task_spec_for(
         raise DatasetError(
             f"the cameras {cameras} have different frame sizes {sorted(sizes)}", field=cameras[0]
         )
-    env = env or demos.env_args.get("env_name")
+    env = env or demos.env_args.get("env_name") or None
     extra = {"cameras": cameras, "image_size": sizes.pop()} if cameras else {}
     return TaskSpec(
-        name=name, obs_dims={k: dims[k] for k in keys}, action_dim=demos.action_dim, env=env, **extra
+        name=name,
+        obs_dims={k: dims[k] for k in keys},
+        action_dim=demos.action_dim,
+        env=env,
+        action_names=action_names_for(demos, env),
+        **extra,
     )
 
 

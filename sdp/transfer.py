@@ -14,7 +14,10 @@ transfer stage starts from the *source* task:
 - cameras both tasks have (same key, frame and crop size) start from the source's camera encoder
   and its columns of the linear map (features are not normalised: nothing to rescale);
 - the action normaliser covers the source's action range too, so the frozen head's outputs mean
-  the same actions they meant for the source (a range the new demos exceed is widened).
+  the same actions they meant for the source (a range the new demos exceed is widened). A task
+  whose action dimension differs from the source's acts through its own action projections
+  (sdp/denoiser.py, ActionProjection), which train from their fresh initialisation: its action
+  range stays its own.
 
 With identical observation keys (e.g. PickPlaceMilk after PickPlaceCan) the new task starts as the
 source's policy; training then only has to learn what differs.
@@ -91,7 +94,8 @@ def warm_start_from(policy: SparseDiffusionPolicy, task: str, source: str) -> No
         for j, e in enumerate(s.candidates):
             if e in pos:
                 r.weight[:, pos[e]] = s.weight[:, j]
-    widen_action_range(new_norm, src_norm)
+    if new_spec.action_dim == src_spec.action_dim:
+        widen_action_range(new_norm, src_norm)
 
 
 def _warm_start_cameras(policy: SparseDiffusionPolicy, task: str, source: str) -> None:

@@ -35,6 +35,7 @@ import h5py
 import numpy as np
 
 from sdp.data.hdf5_guard import Budget, check_tree, dataset, read_numeric, shape_of
+from sdp.data.hdf5_json import check_action_names, json_attr
 from sdp.data.images import (
     ImageMode,
     check_episode_frames,
@@ -73,6 +74,10 @@ def write_demos(
         data = f.create_group("data")
         data.attrs["total"] = int(demos.n_samples)
         data.attrs["env_args"] = json.dumps(demos.env_args)
+        if demos.action_names is not None:
+            data.attrs["action_names"] = json.dumps(check_action_names(demos.action_names, demos.action_dim))
+        if demos.lerobot is not None:
+            data.attrs["lerobot"] = json.dumps(demos.lerobot)
         for name, ep in zip(names, demos.episodes, strict=True):
             g = data.create_group(name)
             g.attrs["num_samples"] = len(ep)
@@ -150,10 +155,20 @@ def read_demos(
             budget.count(data, "total", "data.attrs/total")
         plans = [_plan_episode(data, n, wanted, action_dim, budget, images) for n in names]
         _check_alike(plans)
-        env_args = _env_args(data, budget)
+        env_args = json_attr(data, "env_args", dict, budget) or {}
+        names = json_attr(data, "action_names", list, budget)
+        action_names = None if names is None else check_action_names(names, plans[0].action_dim)
+        lerobot = json_attr(data, "lerobot", dict, budget)
         masks = _masks(f, budget)
         episodes = [_load(p) for p in plans]
-    return DemoSet(episodes=episodes, env_args=env_args, masks=masks, image_shapes=plans[0].image_shapes)
+    return DemoSet(
+        episodes=episodes,
+        env_args=env_args,
+        masks=masks,
+        image_shapes=plans[0].image_shapes,
+        action_names=action_names,
+        lerobot=lerobot,
+    )
 
 
 def demo_names(data: h5py.Group) -> list[str]:
@@ -385,23 +400,6 @@ def _masks(f: h5py.File, budget: Budget) -> dict[str, list[str]]:
     if "mask" not in f or not isinstance(f["mask"], h5py.Group):
         return {}
     return {key: budget.strings(dataset(f["mask"], key, f"mask/{key}"), f"mask/{key}") for key in f["mask"]}
-
-
-def _env_args(data: h5py.Group, budget: Budget) -> dict[str, Any]:
-    if "env_args" not in data.attrs:
-        return {}
-    raw = budget.attr(data, "env_args", "data.attrs/env_args")
-    if isinstance(raw, bytes):
-        raw = raw.decode("utf-8", "replace")
-    try:
-        out = json.loads(str(raw))
-    except (json.JSONDecodeError, RecursionError) as exc:
-        raise DatasetError(
-            f"data.attrs['env_args'] is not valid JSON: {exc}", field="data.attrs/env_args"
-        ) from exc
-    if not isinstance(out, dict):
-        raise DatasetError("data.attrs['env_args'] must be a JSON object", field="data.attrs/env_args")
-    return out
 
 
 def _as_2d(arr: Any, dtype: Any) -> np.ndarray:
