@@ -293,3 +293,17 @@ def test_transfer_warm_start_copies_the_source_cameras(vis_cfg: ModelConfig) -> 
     a = policy.predict_action(obs, "a", generator=torch.Generator().manual_seed(0))
     b = policy.predict_action(obs, "b", generator=torch.Generator().manual_seed(0))
     torch.testing.assert_close(a, b)  # the twin starts as its source's policy
+
+
+def test_an_image_task_with_its_own_action_space(vis_cfg: ModelConfig) -> None:
+    """Cameras and a per-task action projection (another arm's 6 joints) in one obs encoder."""
+    policy = SparseDiffusionPolicy(vis_cfg)
+    spec, ds, norm = image_task("a", vis_cfg)
+    add_task(policy, spec, Stage.BASE, {"a": norm})
+    before = act(policy, "a")
+    arm = TaskSpec("arm", {"robot0_gripper_qpos": 2}, action_dim=6, cameras=CAMS[:1], image_size=(32, 32))
+    add_task(policy, arm, Stage.CONTINUAL, {"arm": Normalizer.fit(torch.randn(40, 2), torch.randn(40, 6))})
+    enc = policy.denoiser.obs_encoders["arm"]
+    assert enc.vision is not None and enc.action is not None
+    assert policy.predict_action(obs_for(policy, "arm"), "arm").shape == (3, vis_cfg.n_action_steps, 6)
+    assert torch.equal(act(policy, "a"), before)

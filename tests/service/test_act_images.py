@@ -15,7 +15,7 @@ from fastapi.testclient import TestClient
 from PIL import Image
 
 from sdp.artifacts import export_stage
-from sdp.client import obs_value
+from sdp.client import obs_value, wire_obs
 from sdp.config import ModelConfig, TaskSpec, TrainConfig
 from sdp.data.dataset import WindowDataset
 from sdp.data.robomimic import write_demos
@@ -105,6 +105,15 @@ def test_every_frame_encoding_gives_the_in_process_actions(
         single[CAMS[1]] = obs_value(obs[CAMS[1]][0])
         r = client.post("/policy/cam/act", json={"obs": single, "seed": 5})
         assert r.status_code == 200 and r.json()["actions"] == want_first
+        # a LeRobot robot's observation as it is: float (To, 3, H, W) frames in [0, 1] under
+        # observation.images.<cam>, through sdp.client.wire_obs (raw uint8 on the wire)
+        lerobot = {"robot0_gripper_qpos": obs["robot0_gripper_qpos"], "task": "lift the cube"}
+        for k in CAMS:
+            lerobot["observation.images." + k[: -len("_image")]] = obs[k].transpose(0, 3, 1, 2) / 255.0
+        wire = wire_obs(lerobot)
+        assert set(wire) == {"robot0_gripper_qpos", *CAMS} and wire[CAMS[0]]["shape"] == [2, SIZE, SIZE, 3]
+        r = client.post("/policy/cam/act", json={"obs": wire, "seed": 5})
+        assert r.status_code == 200 and r.json()["actions"] == want
         # JPEG is lossy: accepted, its own answer; a data URL prefix is accepted too
         jpeg = dict(
             as_png(obs), **{CAMS[0]: ["data:image/jpeg;base64," + png(f, fmt="JPEG") for f in obs[CAMS[0]]]}
