@@ -8,7 +8,7 @@ import io
 import pytest
 import torch
 
-from sdp.artifacts import Artifact, ArtifactIntegrityError, build_policy, golden_tensors, load
+from sdp.artifacts import Artifact, ArtifactIntegrityError, build_policy, export_stage, golden_tensors, load
 from sdp.bundle import load_bundle, write_bundle
 from sdp.config import ModelConfig, TaskSpec, TrainConfig
 from sdp.data.dataset import WindowDataset
@@ -155,6 +155,11 @@ def test_shared_encoder_trains_at_base_only(vis_cfg: ModelConfig) -> None:
     assert not any(".obs_encoders.a.vision." in n for n, _ in policy.named_parameters())  # no own copy
     train(policy, {"a": ds}, FAST)
     before = act(policy, "a")
+    out = export_stage(policy, "base", ["a"], list(range(cfg.n_experts)))
+    assert any(k.startswith("vision.") for k in load(out.trunk))  # the shared encoder rides in the trunk
+    alone = build_policy(cfg, out.trunk, out.experts, [out.tasks[0].artifacts])
+    obs, golden = golden_tensors(out.tasks[0].golden)
+    assert torch.equal(alone.predict_action(obs, "a", generator=torch.Generator().manual_seed(1234)), golden)
     spec, ds, norm = image_task("b", cfg, seed=1)
     add_task(policy, spec, Stage.CONTINUAL, {"b": norm})
     assert not shared & trainable(policy)  # frozen after the base stage
