@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import copy
 import logging
+import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -211,6 +212,7 @@ class SimEnv:
         self.t = 0  # steps since the last reset
         self.cameras = cameras  # frames added to each observation, None: none rendered
         self.renderer = CameraRenderer(env, cameras) if cameras is not None else None
+        self.render_s = 0.0  # seconds spent rendering camera frames since the env was made
 
     # -- episode control -------------------------------------------------------------------------
 
@@ -256,7 +258,9 @@ class SimEnv:
         for k in list(obs):
             obs.setdefault(canonical_obs_key(k), obs[k])
         if self.renderer is not None:
+            t0 = time.perf_counter()
             obs.update(self.renderer.render())
+            self.render_s += time.perf_counter() - t0
         return obs
 
     def is_success(self) -> bool:

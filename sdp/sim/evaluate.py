@@ -65,6 +65,7 @@ class EpisodeResult:
     success: bool
     steps: int  # env steps taken (stops at the first success)
     wall_time: float  # seconds
+    render_time: float = 0.0  # of which rendering the policy's cameras (0: it observes none)
 
 
 @dataclass
@@ -220,7 +221,7 @@ class _Runner:
 
     def run(self, index: int) -> tuple[EpisodeResult, list[dict[str, Any]] | None, str | None]:
         job, env = self.job, self.env
-        t0 = time.perf_counter()
+        t0, render0 = time.perf_counter(), env.render_s
         ep_seed = episode_seed(job.seed, index)
         obs = env.reset(ep_seed)
         if self._reset_takes_seed:
@@ -253,7 +254,8 @@ class _Runner:
                 if success or steps >= job.max_steps:
                     break
         video = recorder.close() if recorder else None
-        result = EpisodeResult(index, ep_seed, bool(success), steps, time.perf_counter() - t0)
+        wall = time.perf_counter() - t0
+        result = EpisodeResult(index, ep_seed, bool(success), steps, wall, env.render_s - render0)
         return result, trace, video
 
 

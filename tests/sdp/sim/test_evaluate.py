@@ -59,7 +59,7 @@ def test_result_is_json_with_wilson_interval():
     d = json.loads(json.dumps(res.to_dict()))
     assert d["success_rate"] == 1.0 and d["successes"] == 2 and d["n_episodes"] == 2
     assert d["ci95"][0] == pytest.approx(0.342, abs=1e-3) and d["ci95"][1] == 1.0
-    assert set(d["episodes"][0]) == {"index", "seed", "success", "steps", "wall_time"}
+    assert set(d["episodes"][0]) == {"index", "seed", "success", "steps", "wall_time", "render_time"}
     assert d["trace"][0] == {"step": 0, "phase": "approach"}
     assert isinstance(res, EvalResult) and res.mean_steps < 100
 
@@ -155,3 +155,5 @@ def test_an_image_policy_is_evaluated_with_its_cameras():
     for k in cams:
         assert seen[0][k] == (np.uint8, (2, 24, 32, 3))
     assert seen[0]["robot0_eef_pos"] == (np.float32, (2, 3))
+    ep = res.episodes[0]
+    assert 0 < ep.render_time < ep.wall_time  # the episode's rendering cost, reported with it
