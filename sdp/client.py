@@ -339,10 +339,11 @@ def wire_obs(obs: Mapping[str, Any]) -> dict[str, Any]:
     - `observation.state` and other low-dim keys go under their own names, as a task imported from
       a LeRobotDataset observes them.
     - A camera `observation.images.<cam>` goes as `<cam>_image`, the task's image key (the
-      importer's names), as uint8 (H, W, 3) frames: a channel-first frame (3, H, W) is transposed,
-      and a float frame in [0, 1] (a LeRobot policy's input) is scaled to 0..255.
-    - uint8 camera frames (..., H, W, 3) travel as raw bytes with their shape (`obs_value`); a
-      `<cam>_image` key that holds base64 PNG/JPEG strings or a raw {shape, data} goes as given.
+      importer's names), as uint8 (H, W, 3) frames (one, or the last To): a channel-first frame
+      (3, H, W) is transposed, and a float frame in [0, 1] (a LeRobot policy's input) is scaled to
+      0..255. They are sent raw, `{"shape": [..., H, W, 3], "data": base64 of the bytes}`.
+    - Any other uint8 camera frames (..., H, W, 3) are sent raw too (`obs_value`); a `<cam>_image`
+      key that holds base64 PNG/JPEG strings or a raw {shape, data} goes as given.
     """
     out: dict[str, Any] = {}
     for key, value in obs.items():
