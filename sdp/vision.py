@@ -165,7 +165,6 @@ class TaskVision(nn.Module):
     def __init__(self, spec: TaskSpec, cfg: ModelConfig):
         super().__init__()
         self.keys = list(spec.cameras)
-        self.image_size = tuple(spec.image_size)
         self.crop_size: tuple[int, int] = tuple(spec.crop_size or spec.image_size)  # type: ignore[assignment]
         self.feature_dim = len(self.keys) * 2 * cfg.vision_keypoints
         # per camera, in spec.cameras order (indexed: camera keys may hold dots, ModuleDict names may not)
