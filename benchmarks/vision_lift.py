@@ -1,0 +1,134 @@
+"""Issue 15's result run, through the service: lift from two cameras plus proprioception, then can
+from cameras as a continual stage, with lift bit-identical after it.
+
+    .venv/bin/python benchmarks/vision_lift.py [--demos 100] [--steps 3000] [--episodes 50] [--size 84]
+        [--encoder cnn|resnet18] [--batch 256] [--data-dir benchmarks/results/vision_lift]
+
+Phases, each timed: render (scripted demos recorded with both cameras, sdp.sim.scripted with
+sdp.sim.cameras, the default render speed-ups), train (a learn job on `sdp serve`: the task observes
+agentview_image, robot0_eye_in_hand_image, robot0_eef_pos, robot0_eef_quat, robot0_gripper_qpos;
+no object state), evaluate (an evaluate job: robosuite rollouts rendering the task's cameras).
+Then can the same way as a continual stage, and lift evaluated again on the same seeds.
+
+Writes <data-dir>/vision_lift.json: wall times, training samples/s, success rates with Wilson 95%
+intervals, each evaluation's rendering share, and the continual stage's golden check. The data dir
+keeps the demos and the registry: a second run reuses the demo files.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from benchmarks.tables.service_run import Service, wait_job  # noqa: E402
+from sdp.data.robomimic import write_demos  # noqa: E402
+from sdp.sim.cameras import DEFAULT_CAMERAS, Cameras  # noqa: E402
+from sdp.sim.scripted import collect_demos  # noqa: E402
+
+KEYS = [
+    "robot0_eef_pos",
+    "robot0_eef_quat",
+    "robot0_gripper_qpos",
+    "agentview_image",
+    "robot0_eye_in_hand_image",
+]
+
+
+def render(task: str, n: int, size: int, out: Path, seed: int) -> dict[str, Any]:
+    """Scripted demos of `task` with both cameras, written to `out` (reused when it exists)."""
+    if out.exists():
+        return {"file": str(out), "reused": True}
+    t0 = time.perf_counter()
+    demos, stats = collect_demos(task, n, seed=seed, cameras=Cameras(DEFAULT_CAMERAS, size, size))
+    write_demos(out, demos)
+    wall = time.perf_counter() - t0
+    return {"file": str(out), "demos": len(demos.episodes), "samples": demos.n_samples, "wall_s": wall}
+
+
+def learn(client: Any, task: str, dataset: Path, steps: int) -> dict[str, Any]:
+    t0 = time.perf_counter()
+    job = wait_job(client, client.learn(task, dataset, steps=steps, obs_keys=KEYS), f"learn {task}")
+    res = job.get("result") or {}
+    keep = (
+        "stage",
+        "version",
+        "steps",
+        "final_loss",
+        "train_wall_s",
+        "samples_per_s",
+        "params",
+        "golden_check",
+    )
+    return {"wall_s": time.perf_counter() - t0, **{k: res[k] for k in keep if k in res}}
+
+
+def evaluated(client: Any, task: str, episodes: int, seed: int, max_steps: int | None) -> dict[str, Any]:
+    t0 = time.perf_counter()
+    job = wait_job(
+        client, client.evaluate(task, episodes=episodes, seed=seed, max_steps=max_steps), f"eval {task}"
+    )
+    r = job["result"]
+    eps = r.get("episodes") or []
+    wall, rend = sum(e.get("wall_time", 0.0) for e in eps), sum(e.get("render_time", 0.0) for e in eps)
+    out = {k: r[k] for k in ("success_rate", "ci95", "n_episodes", "successes", "mean_steps") if k in r}
+    out.update(
+        version=r.get("version"),
+        wall_s=time.perf_counter() - t0,
+        render_share=rend / wall if wall else None,
+        episode_success=[bool(e["success"]) for e in eps],
+    )
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--demos", type=int, default=100, help="scripted demos per task")
+    ap.add_argument("--steps", type=int, default=3000, help="optimizer steps per stage")
+    ap.add_argument("--episodes", type=int, default=50, help="evaluation episodes per task")
+    ap.add_argument("--size", type=int, default=84, help="camera frames are size x size")
+    ap.add_argument("--encoder", default="cnn", choices=["cnn", "resnet18"])
+    ap.add_argument("--batch", type=int, default=256)
+    ap.add_argument("--max-steps", type=int, default=None, help="episode step cap (default: the task's)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--data-dir", type=Path, default=ROOT / "benchmarks" / "results" / "vision_lift")
+    args = ap.parse_args()
+    d = args.data_dir
+    d.mkdir(parents=True, exist_ok=True)
+    report: dict[str, Any] = {"args": {k: str(v) for k, v in vars(args).items()}, "keys": KEYS}
+    report["render"] = {
+        t: render(t, args.demos, args.size, d / f"{t}_im{args.size}.hdf5", args.seed) for t in ("lift", "can")
+    }
+    env = {
+        "SDP_MODEL_CONFIG": json.dumps({"vision_encoder": args.encoder}),
+        "SDP_TRAIN_CONFIG": json.dumps({"batch_size": args.batch}),
+    }
+    with Service(d / "service", env) as client:
+        report["lift"] = {"train": learn(client, "lift", d / f"lift_im{args.size}.hdf5", args.steps)}
+        report["lift"]["evaluate"] = evaluated(client, "lift", args.episodes, args.seed, args.max_steps)
+        report["can"] = {"train": learn(client, "can", d / f"can_im{args.size}.hdf5", args.steps)}
+        report["can"]["evaluate"] = evaluated(client, "can", args.episodes, args.seed, args.max_steps)
+        report["lift_after_can"] = evaluated(client, "lift", args.episodes, args.seed, args.max_steps)
+    same = report["lift_after_can"]["episode_success"] == report["lift"]["evaluate"]["episode_success"]
+    report["lift_episodes_identical_after_can"] = same
+    (d / "vision_lift.json").write_text(json.dumps(report, indent=2))
+    for t in ("lift", "can"):
+        ev, tr = report[t]["evaluate"], report[t]["train"]
+        print(
+            f"{t}: success {ev['success_rate']:.2f} [{ev['ci95'][0]:.2f}, {ev['ci95'][1]:.2f}] over {ev['n_episodes']} "
+            f"episodes; train {tr.get('train_wall_s')} s at {tr.get('samples_per_s')} samples/s; evaluate "
+            f"{ev['wall_s']:.0f} s ({100 * (ev['render_share'] or 0):.0f}% rendering)"
+        )
+    print(
+        f"lift after can: {report['lift_after_can']['success_rate']:.2f}, episode by episode the same: {same}"
+    )
+
+
+if __name__ == "__main__":
+    main()
