@@ -19,7 +19,8 @@ Ownership: by default each task owns one encoder per camera (in its ObsEncoder, 
 `obs_encoder` artifact), so a later stage cannot touch an older task's encoder. With
 `ModelConfig.vision_shared`, one encoder serves every task and camera; it lives in the trunk, so the
 base stage trains it and every later stage finds it frozen (sdp/stages.py), and each task owns only
-its linear map from the features.
+its linear map from the features. It learns only from the base stage's cameras: after a state-only
+base it stays at its random initialisation.
 
 Exactness at inference: as in sdp/nn.py, when gradients are off each frame goes through the trunk
 on its own (a batch of one), so a frame's features do not depend on the batch it is served in
