@@ -4,7 +4,7 @@ A bundle is a zip of `manifest.json` plus one safetensors blob per artifact, nam
 exactly what the service would assemble for the task, runnable without the service:
 
     policy = sdp.load_bundle("lift.sdp.zip")
-    actions = policy(obs_history)  # {key: (To, D)} -> (Ta, Da)
+    actions = policy(obs_history)  # {key: (To, D), camera: (To, H, W, 3) uint8} -> (Ta, Da)
 """
 
 from __future__ import annotations
@@ -21,10 +21,11 @@ import torch
 
 from sdp.artifacts import Artifact, TaskArtifacts, build_policy, task_expert_ids
 from sdp.config import ModelConfig, TaskSpec
-from sdp.data.types import canonicalize_obs
+from sdp.data.types import camera_of, canonicalize_obs
 from sdp.moe import RoutingRecord
 from sdp.policy import SparseDiffusionPolicy
 from sdp.seeding import episode_seed
+from sdp.sim.cameras import Cameras
 
 BUNDLE_FORMAT = "sdp-bundle/1"
 
@@ -43,6 +44,15 @@ class TaskPolicy:
         self.n_obs_steps = policy.cfg.n_obs_steps
         self.reset()
 
+    @property
+    def cameras(self) -> Cameras | None:
+        """The cameras the evaluator renders for this task (sdp.sim.evaluate), at its frame size with
+        sdp's default render options (those `sdp demos generate --cameras` records); None: none."""
+        spec = self.policy.tasks[self.task]
+        if not spec.cameras:
+            return None
+        return Cameras(tuple(camera_of(k) for k in spec.cameras), *spec.image_size)
+
     def reset(self, seed: int | None = None) -> None:
         """Start an episode (seed: the episode's seed; default: the policy's own)."""
         self.episode = self.seed if seed is None else seed
@@ -50,8 +60,14 @@ class TaskPolicy:
 
     def _batch(self, obs_history: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
         obs = canonicalize_obs(obs_history)
-        keys = self.policy.tasks[self.task].obs_keys
-        return {k: torch.as_tensor(np.asarray(obs[k], dtype=np.float32))[None] for k in keys if k in obs}
+        spec = self.policy.tasks[self.task]
+        out = {
+            k: torch.as_tensor(np.asarray(obs[k], dtype=np.float32))[None] for k in spec.obs_keys if k in obs
+        }
+        for k in spec.cameras:  # (To, H, W, 3) uint8 frames
+            if k in obs:
+                out[k] = torch.as_tensor(np.asarray(obs[k], dtype=np.uint8))[None]
+        return out
 
     def __call__(self, obs_history: dict[str, np.ndarray]) -> np.ndarray:
         gen = torch.Generator().manual_seed(episode_seed(self.episode, self.calls))

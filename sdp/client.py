@@ -7,6 +7,10 @@
     job = sdp.job(job["job_id"], wait=True, progress=print)
     actions = sdp.act("lift", obs_history, seed=0)  # {key: (To, D) or (D,)} -> (Ta, Da)
 
+Camera keys take uint8 frames, (To, H, W, 3) or one frame (H, W, 3): they travel as raw bytes with
+their shape (`{"shape", "data": base64}`, lossless and compact); a string or a list of strings is
+sent as given (base64 PNG or JPEG frames).
+
 Every API error raises `APIError(status, detail, field)`, whose message is one line
 (`422 obs['object']: ...`); a service that cannot be reached raises `ServiceUnreachable`, naming the
 URL. Both are `ClientError`s.
@@ -237,8 +241,9 @@ class Client:
 
     def act(self, task: str, obs_history: Mapping[str, Any], seed: int | None = None) -> np.ndarray:
         """An action chunk (Ta, Da) float32 for the last To observations of each key, oldest first
-        ((To, D) arrays, or single frames (D,)). Keys the task does not use are ignored, so a robot
-        may send its whole observation dict. The same seed and version give the same actions.
+        ((To, D) arrays, or single frames (D,); camera frames uint8 (To, H, W, 3) or (H, W, 3)). Keys
+        the task does not use are ignored, so a robot may send its whole observation dict. The same
+        seed and version give the same actions.
 
         A LeRobot robot observation works as it is (`wire_obs`): numpy arrays or torch tensors
         under `observation.state` and `observation.images.<cam>`, e.g. the frame
@@ -337,19 +342,29 @@ def wire_obs(obs: Mapping[str, Any]) -> dict[str, Any]:
       importer's names), as uint8 (H, W, 3) frames (one, or the last To): a channel-first frame
       (3, H, W) is transposed, and a float frame in [0, 1] (a LeRobot policy's input) is scaled to
       0..255. They are sent raw, `{"shape": [..., H, W, 3], "data": base64 of the bytes}`.
+    - Any other uint8 camera frames (..., H, W, 3) are sent raw too (`obs_value`); a `<cam>_image`
+      key that holds base64 PNG/JPEG strings or a raw {shape, data} goes as given.
     """
     out: dict[str, Any] = {}
     for key, value in obs.items():
+        if key.endswith("_image") and _encoded(value):  # PNG/JPEG base64 or raw {shape, data}: as given
+            out[key] = value
+            continue
         if isinstance(value, (str, bytes)):
             continue
         arr = _numpy(value)
         if key.startswith(LEROBOT_IMAGE_PREFIX):
-            frames = np.ascontiguousarray(_frames(arr))
-            raw = base64.b64encode(frames.tobytes()).decode("ascii")
-            out[key[len(LEROBOT_IMAGE_PREFIX) :] + "_image"] = {"shape": list(frames.shape), "data": raw}
+            out[key[len(LEROBOT_IMAGE_PREFIX) :] + "_image"] = obs_value(_frames(arr))
         else:
-            out[key] = arr.tolist()
+            out[key] = obs_value(arr)
     return out
+
+
+def _encoded(value: Any) -> bool:
+    """Camera frames already in a wire form: a base64 string, a list of them, or {shape, data}."""
+    if isinstance(value, (str, dict)):
+        return True
+    return isinstance(value, list) and bool(value) and all(isinstance(v, str) for v in value)
 
 
 def _numpy(value: Any) -> np.ndarray:
@@ -368,6 +383,18 @@ def _frames(arr: np.ndarray) -> np.ndarray:
             arr = arr * 255.0
         arr = np.clip(np.rint(np.nan_to_num(arr)), 0, 255).astype(np.uint8)
     return arr
+
+
+def obs_value(value: Any) -> Any:
+    """One observation key as JSON: uint8 camera frames (..., H, W, 3) as raw bytes with their shape,
+    frames already encoded (base64 strings, {shape, data}) as given, anything else as nested lists."""
+    if _encoded(value):
+        return value
+    arr = _numpy(value)
+    if arr.dtype == np.uint8 and arr.ndim in (3, 4) and arr.shape[-1] == 3:
+        data = base64.b64encode(np.ascontiguousarray(arr).tobytes()).decode("ascii")
+        return {"shape": list(arr.shape), "data": data}
+    return arr.tolist()
 
 
 def _seg(value: Any) -> str:

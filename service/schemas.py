@@ -74,6 +74,11 @@ class DatasetOut(BaseModel):
     obs_keys: dict[str, int] = Field(
         description="Low-dim observation keys and their dims.", examples=[OBS_KEYS_EXAMPLE]
     )
+    image_shapes: dict[str, list[int]] = Field(
+        default_factory=dict,
+        description="Camera keys and their frames' [H, W, 3] (uint8): name them in `obs_keys` to learn from them.",
+        examples=[{"agentview_image": [84, 84, 3]}],
+    )
     action_dim: int = Field(description="Action dimension.", examples=[7])
     env_args: dict[str, Any] = Field(
         description="robomimic env_args of the file (env name, kwargs).",
@@ -113,7 +118,8 @@ class LearnRequest(Request):
         max_length=64,
         description="Observation keys to use; null: object, robot0_eef_pos, robot0_eef_quat, robot0_gripper_qpos, "
         "or every low-dim key of a dataset that lacks them (e.g. observation.state of a LeRobot import). "
-        "`object-state` is accepted for `object`.",
+        "`object-state` is accepted for `object`. Camera keys of the dataset (its `image_shapes`, e.g. "
+        "`agentview_image`) give the task a vision encoder per camera (sdp/vision.py).",
         examples=[["object", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos"]],
     )
     steps: int | None = Field(
@@ -234,6 +240,12 @@ class TaskDetail(BaseModel):
     obs_keys: dict[str, int] = Field(
         description="Observation keys /act needs, with their dims.", examples=[OBS_KEYS_EXAMPLE]
     )
+    cameras: dict[str, list[int]] = Field(
+        default_factory=dict,
+        description="Camera keys /act needs, with their frame size [H, W] (RGB uint8); empty for a "
+        "state-only task.",
+        examples=[{"agentview_image": [84, 84]}],
+    )
     action_dim: int = Field(description="Action dimension: the numbers /act returns per step.", examples=[7])
     action_names: list[str] | None = Field(
         default=None,
@@ -333,7 +345,9 @@ class ActRequest(JsonTyped):
         min_length=1,
         description="Observation history: key -> the last To frames, oldest first ([[...], ...]), or a single frame "
         "([...], repeated To times as at an episode's start). Keys the task does not use are ignored; "
-        "`object-state` is accepted for `object`.",
+        "`object-state` is accepted for `object`. A camera key (e.g. `agentview_image`) holds base64 PNG or "
+        'JPEG frames (a string, or a list of To strings), raw uint8 `{"shape": [To, H, W, 3], "data": '
+        "base64 bytes}`, or nested uint8 arrays (To, H, W, 3); frames are the task's size, RGB.",
         examples=[
             {
                 "object": [[0.0] * 10, [0.0] * 10],

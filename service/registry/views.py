@@ -115,6 +115,7 @@ class ViewsMixin(RegistryBase):
                 "name": name,
                 "env": rv.spec.get("env", task.env),
                 "obs_keys": dict(rv.spec["obs_dims"]),
+                "cameras": {k: list(rv.spec.get("image_size", ())) for k in rv.spec.get("cameras", [])},
                 "action_dim": rv.spec["action_dim"],
                 "action_names": rv.spec.get("action_names"),
                 "evaluable": simulator_for(rv.spec.get("env", task.env), name) is not None,

@@ -59,7 +59,7 @@ def test_result_is_json_with_wilson_interval():
     d = json.loads(json.dumps(res.to_dict()))
     assert d["success_rate"] == 1.0 and d["successes"] == 2 and d["n_episodes"] == 2
     assert d["ci95"][0] == pytest.approx(0.342, abs=1e-3) and d["ci95"][1] == 1.0
-    assert set(d["episodes"][0]) == {"index", "seed", "success", "steps", "wall_time"}
+    assert set(d["episodes"][0]) == {"index", "seed", "success", "steps", "wall_time", "render_time"}
     assert d["trace"][0] == {"step": 0, "phase": "approach"}
     assert isinstance(res, EvalResult) and res.mean_steps < 100
 
@@ -123,3 +123,37 @@ def test_video_of_one_episode(tmp_path):
     # recording does not change the rollout
     plain = evaluate(ChunkPolicy(), task="lift", episodes=2, max_steps=6)
     assert [e.steps for e in plain.episodes] == [e.steps for e in res.episodes]
+
+
+def test_an_image_policy_is_evaluated_with_its_cameras():
+    """A TaskPolicy of a camera task makes the evaluator render its cameras at its frame size, and
+    the history holds uint8 frames (To, H, W, 3) beside the low-dim keys."""
+    from sdp.bundle import TaskPolicy
+    from sdp.config import ModelConfig, TaskSpec
+    from sdp.normalizer import Normalizer
+    from sdp.policy import SparseDiffusionPolicy
+    from sdp.stages import Stage, add_task
+
+    cams = ["agentview_image", "robot0_eye_in_hand_image"]
+    cfg = ModelConfig(
+        n_layer=1, n_emb=32, n_head=2, expert_hidden=32, n_experts=2, vision_width=4, vision_keypoints=4
+    )
+    spec = TaskSpec("lift", {"robot0_eef_pos": 3}, cameras=cams, image_size=(24, 32), env="lift")
+    policy = SparseDiffusionPolicy(cfg)
+    add_task(policy, spec, Stage.BASE, {"lift": Normalizer(3, 7)})
+    seen = []
+
+    class Watching(TaskPolicy):
+        def __call__(self, obs_history):
+            seen.append({k: (v.dtype, v.shape) for k, v in obs_history.items()})
+            return super().__call__(obs_history)
+
+    tp = Watching(policy.eval(), "lift")
+    assert tp.cameras is not None and tp.cameras.names == ("agentview", "robot0_eye_in_hand")
+    res = evaluate(tp, task="lift", episodes=1, max_steps=9, trace_episode=None)
+    assert res.n_episodes == 1 and len(seen) == 2  # 9 steps in chunks of Ta = 8
+    for k in cams:
+        assert seen[0][k] == (np.uint8, (2, 24, 32, 3))
+    assert seen[0]["robot0_eef_pos"] == (np.float32, (2, 3))
+    ep = res.episodes[0]
+    assert 0 < ep.render_time < ep.wall_time  # the episode's rendering cost, reported with it
