@@ -4,6 +4,8 @@ Settings compared, interleaved in rounds so that machine noise hits them alike:
 - fp32 vs bf16 autocast;
 - SDPA's default CPU kernel (flash) vs the math backend;
 - SDP vs the dense TCD model with the same active parameters.
+The CPU model, torch's capability and whether the CPU has AMX bf16 tiles are recorded with the
+result, and the last line gives best SDP / best dense samples/s, each on its fastest setting.
 
     python benchmarks/train_throughput.py [--rounds 4] [--steps 6] [--threads 2]
 """
@@ -24,6 +26,7 @@ from sdp.baselines import TCDPolicy
 from sdp.config import ModelConfig, TaskSpec
 from sdp.data.dataset import WindowDataset
 from sdp.data.synthetic import synthetic_demos
+from sdp.machine import cpu_model, has_amx_bf16
 from sdp.normalizer import Normalizer
 from sdp.policy import SparseDiffusionPolicy
 from sdp.stages import Stage, add_task
@@ -74,11 +77,12 @@ def main() -> None:
     times: dict[tuple, list[float]] = {s: [] for s in settings}
     for _ in range(args.rounds):
         for s in settings:
-            times[s].append(step_time(*models[s[0]], args.steps, args.batch, s[1], s[2]))
+            times[s].append(step_time(*models[s[0]], args.steps, args.batch, *s[1:]))
     base = statistics.median(times[("sdp", False, False)])
     rows = []
     print(
-        f"batch {args.batch}, torch threads {args.threads}, median of {args.rounds} rounds x {args.steps} steps\n"
+        f"{cpu_model()} ({torch.backends.cpu.get_cpu_capability()}, AMX bf16: {has_amx_bf16()}), batch {args.batch}, torch threads "
+        f"{args.threads}, median of {args.rounds} rounds x {args.steps} steps\n"
     )
     print("| model | autocast | attention | samples/s | x sdp fp32 flash |\n|---|---|---|---|---|")
     for (m, bf16, math), ts in times.items():
@@ -93,12 +97,25 @@ def main() -> None:
             }
         )
         print(
-            f"| {m} | {'bf16' if bf16 else 'fp32'} | {'math' if math else 'default'} | {args.batch / t:.0f} | {base / t:.2f} |"
+            f"| {m} | {'bf16' if bf16 else 'fp32'} | {'math' if math else 'default'} "
+            f"| {args.batch / t:.0f} | {base / t:.2f} |"
         )
+    best = {m: max(r["samples_per_s"] for r in rows if r["model"] == m) for m in models}
+    print(f"\nbest SDP / best dense samples/s: {best['sdp'] / best['dense']:.2f}")
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "train_throughput.json").write_text(
         json.dumps(
-            {"benchmark": "train_throughput", "threads": args.threads, "batch": args.batch, "rows": rows},
+            {
+                "benchmark": "train_throughput",
+                "cpu_model": cpu_model(),
+                "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+                "amx_bf16": has_amx_bf16(),
+                "torch": torch.__version__,
+                "threads": args.threads,
+                "batch": args.batch,
+                "rows": rows,
+                "best_sdp_over_best_dense": best["sdp"] / best["dense"],
+            },
             indent=2,
         )
     )

@@ -53,9 +53,9 @@ class TCDDenoiser(Denoiser):
         self.task_emb[spec.name] = nn.Parameter(torch.randn(1, 1, self.cfg.n_emb) * 0.02)
         return super().add_obs_encoder(spec)
 
-    def fixed_tokens(self, obs: Tensor, task: str) -> Tensor:
+    def fixed_tokens(self, obs: Tensor, task: str, images: dict[str, Tensor] | None = None) -> Tensor:
         """[task token, obs tokens] (B, 1+To, d): the memory after the time token."""
-        o_tok = self.obs_encoders[task](obs)  # (B, To, d)
+        o_tok = self.obs_encoders[task](obs, images, self.vision)  # (B, To, d)
         return torch.cat([self.task_emb[task].expand(o_tok.shape[0], 1, -1).to(o_tok.dtype), o_tok], dim=1)
 
     def task_norms(self, task: str) -> Tensor | None:
@@ -69,12 +69,13 @@ class TCDDenoiser(Denoiser):
         task: str,
         aux: list[Tensor] | None = None,
         record: RoutingRecord | None = None,
+        images: dict[str, Tensor] | None = None,
     ) -> Tensor:
         B = sample.shape[0]
         x = self.drop(self.action_in(sample, task) + self.pos_emb)  # (B, H, d)
         t_tok = self.time_emb(timestep).unsqueeze(1).to(x.dtype)  # (B, 1, d)
         task_tok = self.task_emb[task].expand(B, 1, -1).to(x.dtype)  # (B, 1, d)
-        o_tok = self.obs_encoders[task](obs)  # (B, To, d)
+        o_tok = self.obs_encoders[task](obs, images, self.vision)  # (B, To, d)
         mem = torch.cat([t_tok, task_tok, o_tok], dim=1) + self.cond_pos_emb  # (B, 2+To, d)
         mem = self.cond_encoder(self.drop(mem))
         for block in self.blocks:

@@ -39,6 +39,18 @@ def cpu_model() -> str:
     return m.group(1).strip() if m else (platform.processor() or platform.machine())
 
 
+@functools.cache
+def has_amx_bf16() -> bool:
+    """Whether the CPU has AMX bf16 tiles (Linux's `amx_bf16` flag). torch's get_cpu_capability()
+    says "AVX512" on such hosts too, so it cannot tell them apart."""
+    try:
+        text = Path("/proc/cpuinfo").read_text(errors="replace")
+    except OSError:
+        return False
+    m = re.search(r"^flags\s*:\s*(.+)$", text, re.MULTILINE)
+    return bool(m) and "amx_bf16" in m.group(1).split()
+
+
 def _blas() -> str:
     """The BLAS torch was built with, and its version, from torch's build configuration."""
     config = torch.__config__.show()
