@@ -36,8 +36,16 @@ def camera_of(key: str) -> str:
     return key[: -len(IMAGE_SUFFIX)] if is_image_key(key) else key
 
 
+# LeRobot names a camera's frames `observation.images.<cam>`; the import stores them as `<cam>_image`.
+LEROBOT_IMAGE_PREFIX = "observation.images."
+
+
 def canonical_obs_key(key: str) -> str:
-    """Map an observation key to its canonical name (`object-state` -> `object`)."""
+    """Map an observation key to its canonical name: `object-state` -> `object`, and LeRobot's
+    `observation.images.<cam>` -> `<cam>_image` (the key sdp.data.lerobot imports the camera as), so
+    a LeRobot robot's observation is taken as it is."""
+    if key.startswith(LEROBOT_IMAGE_PREFIX) and len(key) > len(LEROBOT_IMAGE_PREFIX):
+        return image_key(key[len(LEROBOT_IMAGE_PREFIX) :])
     return OBS_KEY_ALIASES.get(key, key)
 
 

@@ -114,6 +114,14 @@ def test_every_frame_encoding_gives_the_in_process_actions(
         assert set(wire) == {"robot0_gripper_qpos", *CAMS} and wire[CAMS[0]]["shape"] == [2, SIZE, SIZE, 3]
         r = client.post("/policy/cam/act", json={"obs": wire, "seed": 5})
         assert r.status_code == 200 and r.json()["actions"] == want
+        # the same names straight to /act, without the client: observation.images.<cam> is <cam>_image
+        named = {"robot0_gripper_qpos": raw["robot0_gripper_qpos"]}
+        named.update({"observation.images." + k[: -len("_image")]: as_png(obs)[k] for k in CAMS})
+        r = client.post("/policy/cam/act", json={"obs": named, "seed": 5})
+        assert r.status_code == 200 and r.json()["actions"] == want
+        bad = {**named, "observation.images.agentview": ["not base64 at all!"] * 2}
+        r = client.post("/policy/cam/act", json={"obs": bad, "seed": 5})
+        assert r.status_code == 422 and r.json()["field"] == f"obs.{CAMS[0]}"
         # JPEG is lossy: accepted, its own answer; a data URL prefix is accepted too
         jpeg = dict(
             as_png(obs), **{CAMS[0]: ["data:image/jpeg;base64," + png(f, fmt="JPEG") for f in obs[CAMS[0]]]}
