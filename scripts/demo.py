@@ -14,7 +14,7 @@ The server is left running: `python scripts/demo.py --stop` stops it. A rerun re
 last one stopped (`demo-state.json` in the data dir records finished jobs). `--quick` is a smoke test
 with a tiny model, a few demos and steps; it takes a few minutes on a laptop CPU.
 
-    python scripts/demo.py                     # the full demo, ~25 min on CPU
+    python scripts/demo.py                     # the full demo, 45+ min on a 2-core CPU
     python scripts/demo.py --quick --data-dir /tmp/sdp-quick
     python scripts/demo.py --stop
 """
@@ -42,13 +42,15 @@ from service.cli.remote import check_finished, console, follow_job
 # (task, learn mode): lift on an empty registry is a base stage
 STAGES = [("lift", "auto"), ("can", "continual"), ("bread", "transfer")]
 STAGE_KIND = {"auto": "base", "continual": "continual", "transfer": "transfer"}
-# Sized for under 25 minutes on a 2-core CPU. Measured: 50 demos with lift 800 / can 1500 steps gave
-# lift 80% and can 10% (10.6 min); the tables' runs (150 demos) reached lift 100% after 2000 steps
-# and can 94% after 2000. `--steps N` sets every stage; `make tables` trains longer.
+# Measured (2-core Xeon, shared, 2026-12-15, clean clone): lift 1000 / can 2000 / bread 2000 gave
+# lift 100%, can 40% and bread 35% of 20 episodes in 94 min of a host that other work shared
+# (270-520 samples/s). The 1000-step lift starves the trunk that every later stage keeps frozen:
+# the transfer study's can stage after a 2000-step lift reached 0.88 [0.76, 0.94] (n=50) at the same
+# 2000 steps. So lift trains 2000 steps (unmeasured end to end as yet). `--steps N` sets every stage.
 # Every stage records its success curve at 3 points (step 0, half-way, the end; `curve_episodes` each).
 FULL = {
     "demos": 100,
-    "steps": {"lift": 1000, "can": 2000, "bread": 2000},
+    "steps": {"lift": 2000, "can": 2000, "bread": 2000},
     "episodes": 20,
     "max_steps": None,
     "curve_episodes": 10,
@@ -81,7 +83,7 @@ def parse_args() -> argparse.Namespace:
     p.add_argument(
         "--steps",
         type=int,
-        help="Training steps of every stage (default: lift 1000, can 2000, bread 2000; quick: 20).",
+        help="Training steps of every stage (default: 2000 each; quick: 20).",
     )
     p.add_argument("--episodes", type=int, help="Evaluation episodes per task (default: 20; quick: 2).")
     return p.parse_args()
