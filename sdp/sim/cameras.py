@@ -137,6 +137,7 @@ class CameraRenderer:
         self.env = env  # the robosuite env (SimEnv.env)
         self.cameras = cameras
         self._sim: Any = None  # the sim the context was made for; robosuite replaces it on an XML reset
+        self._ctx: Any = None  # that context (also the sim's own, unless someone replaced it)
         have = list(env.sim.model.camera_names)
         missing = [n for n in cameras.names if n not in have]
         if missing:
@@ -144,51 +145,67 @@ class CameraRenderer:
 
     def render(self) -> dict[str, np.ndarray]:
         """{"<camera>_image": (H, W, 3) uint8, upright} for the current state (after sim.forward())."""
-        sim = self.env.sim
-        if sim is not self._sim:
-            self._attach(sim)
-        sim._render_context_offscreen.gl_ctx.make_current()  # this env's GL context, not the newest one
-        cams, h, w = self.cameras, self.cameras.height, self.cameras.width
-        model = sim.model._model
-        saved = None
-        if not cams.options.scene_lights and model.nlight:
-            saved = model.light_active.copy()
-            model.light_active[:] = 0  # restored below: the model (and its XML) stays as it was
-        try:
-            return {
-                image_key(name): np.ascontiguousarray(sim.render(width=w, height=h, camera_name=name)[::-1])
-                for name in cams.names
-            }
-        finally:
-            if saved is not None:
-                model.light_active[:] = saved
-
-    def _attach(self, sim: Any) -> None:
-        import mujoco
-        from robosuite.utils.binding_utils import MjRenderContextOffscreen
-
-        opts, h, w = self.cameras.options, self.cameras.height, self.cameras.width
-        model = sim.model._model
-        vis = (model.vis.global_.offwidth, model.vis.global_.offheight, model.vis.quality.offsamples)
-        try:  # the context reads these once, when it is made; the model keeps its own values
-            if opts.frame_sized_buffer:
-                model.vis.global_.offwidth, model.vis.global_.offheight = w, h
-            if not opts.multisample:
-                model.vis.quality.offsamples = 0
-            size = (w, h) if opts.frame_sized_buffer else (640, 480)  # robosuite's default GL buffer
-            ctx = MjRenderContextOffscreen(sim, device_id=-1, max_width=size[0], max_height=size[1])
-        finally:
-            model.vis.global_.offwidth, model.vis.global_.offheight, model.vis.quality.offsamples = vis
-        # as robosuite sets its own context at reset: visual meshes, not collision ones
-        ctx.vopt.geomgroup[0] = int(bool(getattr(self.env, "render_collision_mesh", False)))
-        ctx.vopt.geomgroup[1] = int(bool(getattr(self.env, "render_visual_mesh", True)))
-        flags = mujoco.mjtRndFlag
-        ctx.scn.flags[flags.mjRND_SHADOW] = int(opts.shadows)
-        ctx.scn.flags[flags.mjRND_REFLECTION] = int(opts.reflections)
-        ctx.scn.flags[flags.mjRND_SKYBOX] = int(opts.skybox)
-        self._sim = sim
+        sim, cams = self.env.sim, self.cameras
+        if sim is not self._sim:  # the new context becomes the sim's own (robosuite's constructor)
+            self._ctx = offscreen_context(self.env, sim, cams.options, cams.width, cams.height)
+            self._sim = sim
+        return {image_key(n): draw(self._ctx, n, cams.width, cams.height, cams.options) for n in cams.names}
 
     def close(self) -> None:
         if self._sim is not None:
-            self._sim._render_context_offscreen = None  # frees the GL context
-            self._sim = None
+            if self._sim._render_context_offscreen is self._ctx:
+                self._sim._render_context_offscreen = None  # frees the GL context
+            self._sim = self._ctx = None
+
+
+def offscreen_context(env: Any, sim: Any, options: RenderOptions, width: int, height: int) -> Any:
+    """A robosuite offscreen GL context for `sim` (of robosuite env `env`) that draws what `options`
+    say, visual meshes only, with a buffer of width x height (or robosuite's 640x480).
+
+    robosuite's constructor also makes it the sim's context (`sim._render_context_offscreen`); a
+    caller that wants a context beside that one puts the old one back (sdp.sim.evaluate's video).
+    """
+    import mujoco
+    from robosuite.utils.binding_utils import MjRenderContextOffscreen
+
+    model = sim.model._model
+    vis = (model.vis.global_.offwidth, model.vis.global_.offheight, model.vis.quality.offsamples)
+    try:  # the context reads these once, when it is made; the model keeps its own values
+        if options.frame_sized_buffer:
+            model.vis.global_.offwidth, model.vis.global_.offheight = width, height
+        if not options.multisample:
+            model.vis.quality.offsamples = 0
+        size = (width, height) if options.frame_sized_buffer else (640, 480)  # robosuite's default GL buffer
+        ctx = MjRenderContextOffscreen(sim, device_id=-1, max_width=size[0], max_height=size[1])
+    finally:
+        model.vis.global_.offwidth, model.vis.global_.offheight, model.vis.quality.offsamples = vis
+    # as robosuite sets its own context at reset: visual meshes, not collision ones
+    ctx.vopt.geomgroup[0] = int(bool(getattr(env, "render_collision_mesh", False)))
+    ctx.vopt.geomgroup[1] = int(bool(getattr(env, "render_visual_mesh", True)))
+    flags = mujoco.mjtRndFlag
+    ctx.scn.flags[flags.mjRND_SHADOW] = int(options.shadows)
+    ctx.scn.flags[flags.mjRND_REFLECTION] = int(options.reflections)
+    ctx.scn.flags[flags.mjRND_SKYBOX] = int(options.skybox)
+    return ctx
+
+
+def draw(ctx: Any, camera: str, width: int, height: int, options: RenderOptions) -> np.ndarray:
+    """One frame of `camera` through `ctx`, (height, width, 3) uint8, upright: what `sim.render`
+    does, with this context made current first (several contexts may live in one process)."""
+    from robosuite.utils.binding_utils import _MjSim_render_lock
+
+    sim = ctx.sim
+    ctx.gl_ctx.make_current()
+    model = sim.model._model
+    saved = None
+    if not options.scene_lights and model.nlight:
+        saved = model.light_active.copy()
+        model.light_active[:] = 0  # restored below: the model (and its XML) stays as it was
+    try:
+        with _MjSim_render_lock:
+            ctx.render(width=width, height=height, camera_id=sim.model.camera_name2id(camera))
+            img = ctx.read_pixels(width, height)
+        return np.ascontiguousarray(img[::-1])
+    finally:
+        if saved is not None:
+            model.light_active[:] = saved

@@ -12,6 +12,7 @@ policy gives identical results with workers=1 and workers=4.
 
 from __future__ import annotations
 
+import base64
 import contextlib
 import inspect
 import logging
@@ -31,6 +32,7 @@ import numpy as np
 
 from sdp.data.types import is_image_key
 from sdp.seeding import episode_seed
+from sdp.sim.cameras import RenderOptions, draw, offscreen_context
 from sdp.sim.envs import SimEnv, make_env, sim_task
 from sdp.sim.stats import wilson_interval
 
@@ -52,7 +54,8 @@ class Policy(Protocol):
       frames join the history as `<camera>_image`, uint8 (To, H, W, 3).
     - `trace(obs_history) -> dict` (optional): called right after each policy call in episode
       `trace_episode`; its JSON-able results are stored with the env step index (e.g. router scores
-      per expert, which the dashboard plots).
+      per expert, which the dashboard plots). A policy with cameras also gets the newest frame of its
+      first camera stored with each point (`frame`: base64 PNG, `camera`: its key; see trace_frame).
     """
 
     def __call__(self, obs_history: dict[str, np.ndarray]) -> np.ndarray: ...
@@ -77,6 +80,7 @@ class EvalResult:
     workers: int
     wall_time: float  # seconds for the whole evaluation, process start-up included
     trace: list[dict[str, Any]] | None = None  # [{"step": t, **policy.trace(...)}, ...] of trace_episode
+    # (with cameras, also "frame" and "camera": see trace_frame)
     video: str | None = None  # path of the recorded video (file, or folder of PNGs)
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -218,6 +222,8 @@ class _Runner:
         self._reset_takes_seed = self._reset is not None and _accepts(self._reset, "seed")
         trace = getattr(policy, "trace", None)
         self._trace = trace if callable(trace) else None
+        cams = getattr(policy, "cameras", None)
+        self._trace_camera = cams.keys[0] if cams is not None else None  # its frame joins the trace
 
     def run(self, index: int) -> tuple[EpisodeResult, list[dict[str, Any]] | None, str | None]:
         job, env = self.job, self.env
@@ -243,7 +249,10 @@ class _Runner:
                 expected = f"(Ta, {env.action_dim})"
                 raise ValueError(f"policy returned actions of shape {chunk.shape}, expected {expected}")
             if trace is not None:
-                trace.append({"step": steps, **_jsonable(self._trace(frames))})  # type: ignore[misc]
+                point = {"step": steps, **_jsonable(self._trace(frames))}  # type: ignore[misc]
+                if self._trace_camera in frames:  # what the policy saw last, for the dashboard
+                    point.update(frame=trace_frame(frames[self._trace_camera][-1]), camera=self._trace_camera)
+                trace.append(point)
             for action in chunk:
                 obs, _, success = env.step(action)
                 steps += 1
@@ -253,6 +262,8 @@ class _Runner:
                     recorder.capture()
                 if success or steps >= job.max_steps:
                     break
+        if trace:
+            thin_frames(trace)
         video = recorder.close() if recorder else None
         wall = time.perf_counter() - t0
         result = EpisodeResult(index, ep_seed, bool(success), steps, wall, env.render_s - render0)
@@ -277,6 +288,38 @@ def _jsonable(x: Any) -> Any:
     if isinstance(x, np.ndarray | np.generic):
         return x.tolist()
     return x
+
+
+TRACE_FRAME_SIDE = 96  # a trace's frames are at most this many pixels a side (larger ones shrink)
+TRACE_FRAMES_CHARS = 1_000_000  # base64 characters of one trace's frames in all (see thin_frames)
+
+
+def trace_frame(frame: np.ndarray) -> str:
+    """A camera frame (H, W, 3) uint8 as base64 PNG for a trace, shrunk by a whole factor (area
+    averaging) until neither side exceeds TRACE_FRAME_SIDE. An 84x84 agentview frame of Lift is some
+    8 kB of base64: a 400-step episode in chunks of 8 keeps about 400 kB."""
+    import cv2
+
+    h, w = frame.shape[:2]
+    factor = -(-max(h, w) // TRACE_FRAME_SIDE)  # ceil
+    if factor > 1:
+        frame = cv2.resize(frame, (max(w // factor, 1), max(h // factor, 1)), interpolation=cv2.INTER_AREA)
+    ok, png = cv2.imencode(".png", np.ascontiguousarray(frame[..., ::-1]), [cv2.IMWRITE_PNG_COMPRESSION, 9])
+    if not ok:
+        raise ValueError(f"could not encode a frame of shape {frame.shape} as PNG")
+    return base64.b64encode(png.tobytes()).decode("ascii")
+
+
+def thin_frames(trace: list[dict[str, Any]], budget: int = TRACE_FRAMES_CHARS) -> None:
+    """Bound a trace's frames to `budget` base64 characters: while they exceed it, every other
+    point still holding a frame loses it (the first keeps its own), so a long episode keeps frames
+    spread evenly over it. Points keep their scores either way."""
+    while True:
+        held = [p for p in trace if "frame" in p]
+        if len(held) <= 1 or sum(len(p["frame"]) for p in held) <= budget:
+            return
+        for p in held[1::2]:
+            del p["frame"], p["camera"]
 
 
 def _accepts(fn: Callable[..., Any], name: str) -> bool:
@@ -394,39 +437,40 @@ def _worker_main(job: _Job, factory: Callable[[], Policy], counter: Any, episode
 
 
 class _VideoRecorder:
-    """Renders each step offscreen (robosuite's EGL context); writes mp4 (OpenCV) or PNG frames.
+    """Renders each step offscreen; writes mp4 (OpenCV) or PNG frames.
 
-    The context is attached to this env's sim for one episode only. Its images come out upside-down
-    and are flipped. Rendering only reads the simulation, so a recorded episode equals an unrecorded one.
+    It draws as the policy's cameras are drawn (sdp.sim.cameras: visual meshes only, sdp's render
+    options, a buffer of the video's size) through a GL context of its own, made current at every
+    frame, for one episode only. The sim's own context (the policy's cameras) stays in place, so a
+    recorded episode sees the frames an unrecorded one sees; rendering only reads the simulation.
     """
 
     def __init__(self, env: SimEnv, path: str, camera: str = "frontview", size: tuple[int, int] = (256, 256)):
         self.path = Path(path)
         self.frames: list[np.ndarray] = []
-        self.sim = env.env.sim
         self.camera = camera
         self.size = size
-        self.ok = False
+        self.options = RenderOptions()
+        self.ctx: Any = None
+        sim = env.env.sim
+        own = sim._render_context_offscreen
         try:
-            from robosuite.utils.binding_utils import MjRenderContextOffscreen
-
-            self.sim.add_render_context(MjRenderContextOffscreen(self.sim, device_id=-1))
-            self.ok = True
+            self.ctx = offscreen_context(env.env, sim, self.options, *size)
             self.capture()
         except Exception as exc:  # no GL context: the evaluation goes on without video
             log.warning("video disabled: cannot render offscreen (%s)", exc)
-            self.ok = False
+            self.ctx = None
+        finally:
+            sim._render_context_offscreen = own  # robosuite made ours the sim's: put its own back
 
     def capture(self) -> None:
-        if self.ok:
+        if self.ctx is not None:
             w, h = self.size
-            img = self.sim.render(width=w, height=h, camera_name=self.camera)
-            self.frames.append(np.ascontiguousarray(img[::-1]))  # (H, W, 3) uint8 RGB, upright
+            self.frames.append(draw(self.ctx, self.camera, w, h, self.options))  # (H, W, 3) upright
 
     def close(self) -> str | None:
-        if self.ok:
-            self.sim._render_context_offscreen = None  # free the GL context
-        if not self.ok or not self.frames:
+        self.ctx = None  # frees the GL context
+        if not self.frames:
             return None
         return write_video(self.frames, self.path)
 

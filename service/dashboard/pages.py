@@ -133,7 +133,24 @@ def skills_html(view: m.SkillsView) -> str:
         return empty(f"Evaluation #{view.evaluation.id} has no trace points for layer {view.layer}.")
     ev = view.evaluation
     label = f"Router scores over an episode of task {ev.task}, layer {view.layer}"
-    return f'<figure class="wide">{chart("skills", label)}</figure>'
+    plot = f'<figure class="wide">{chart("skills", label)}</figure>'
+    if not view.frames:  # a state task's trace
+        return plot
+    return f'<div class="beside">{plot}{skills_frame(view)}</div>'
+
+
+def skills_frame(view: m.SkillsView) -> str:
+    """The camera frame of one step of a camera task's trace, beside its chart: the first step's
+    here; charts.js's `skillsFrame` shows the frame of the step under the pointer."""
+    first = next(i for i, f in enumerate(view.frames) if f)
+    camera, step = view.frame_camera or "camera", view.steps[first]
+    return (
+        f'<figure class="frame" data-camera="{esc(camera)}">'
+        f'<img data-frame data-step="{step}" alt="{esc(camera)} at env step {step}" '
+        f'src="data:image/png;base64,{esc(view.frames[first])}">'
+        f"<figcaption><code>{esc(camera)}</code> at env step <b>{step}</b><br>"
+        "<small>the frame the policy saw; point at the chart to see another step</small></figcaption></figure>"
+    )
 
 
 def usage_html(view: m.UsageView) -> str:

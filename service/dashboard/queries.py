@@ -290,7 +290,8 @@ def usage(s: Session, layer: int = 0) -> m.UsageView:
 
 
 # -- skills over time (routing trace of one evaluated episode) --------------------------------------
-TraceLayer = tuple[list[int], list[m.TraceSeries], bool | None, int | None]
+# steps, series, traced episode's success and steps, frames (base64 PNG or None per step), camera
+TraceLayer = tuple[list[int], list[m.TraceSeries], bool | None, int | None, list[str | None], str | None]
 TRACES: LRU[TraceLayer] = LRU(32)  # (evaluation id, job id, created_at, layer) -> one layer's series
 
 
@@ -300,11 +301,16 @@ def _trace_layer(row: Any, layer: int) -> TraceLayer:
     steps: list[int] = []
     scores: list[list[float]] = []
     cands: list[int] | None = None
+    frames: list[str | None] = []
+    camera: str | None = None
     for point in trace:
         layers = point.get("scores") or []
         if layer >= len(layers):
             continue
         steps.append(int(point.get("step", len(steps))))
+        frame = point.get("frame")  # a camera task's trace (sdp.sim.evaluate.trace_frame)
+        frames.append(frame if isinstance(frame, str) else None)
+        camera = camera or point.get("camera")
         scores.append([float(x) for x in layers[layer]])
         if cands is None:
             cl = point.get("candidates") or []
@@ -321,7 +327,9 @@ def _trace_layer(row: Any, layer: int) -> TraceLayer:
     ep = next((e for e in row.results or [] if isinstance(e, dict) and e.get("index") == episode), None)
     success = bool(ep["success"]) if ep and "success" in ep else None
     n_steps = int(ep["steps"]) if ep and "steps" in ep else None
-    return steps, series, success, n_steps
+    if not any(frames):  # a state task's trace: no frames at all
+        frames, camera = [], None
+    return steps, series, success, n_steps, frames, camera
 
 
 def skills(s: Session, evaluation: int | None = None, layer: int = 0) -> m.SkillsView:
@@ -384,7 +392,7 @@ def skills(s: Session, evaluation: int | None = None, layer: int = 0) -> m.Skill
         ).one()
         got = _trace_layer(row, layer)
         TRACES.put(key, got)
-    steps, series, success, n_steps = got
+    steps, series, success, n_steps, frames, camera = got
     index = {x.job_id: x.index for x in st}
     made = s.execute(select(Expert.expert_id, Expert.job_id).where(Expert.layer == layer)).all()
     expert_stage = {r.expert_id: index.get(r.job_id, 0) for r in made}
@@ -395,6 +403,8 @@ def skills(s: Session, evaluation: int | None = None, layer: int = 0) -> m.Skill
             "series": series,
             "episode_success": success,
             "episode_steps": n_steps,
+            "frames": frames,
+            "frame_camera": camera,
             "expert_stage": {e.expert: expert_stage.get(e.expert, 0) for e in series},
         }
     )

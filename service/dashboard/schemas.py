@@ -117,6 +117,12 @@ class SkillsView(BaseModel):
     series: list[TraceSeries]
     episode_success: bool | None
     episode_steps: int | None
+    frames: list[str | None] = Field(
+        default_factory=list,
+        description="a camera task's trace: the camera frame the policy saw at each step, base64 PNG "
+        "(null: not kept, see sdp.sim.evaluate.thin_frames); empty for a state task",
+    )
+    frame_camera: str | None = Field(default=None, description="the camera key of `frames`")
     expert_stage: dict[int, int] = Field(
         default_factory=dict, description="expert id -> 1-based index of the stage that made it"
     )

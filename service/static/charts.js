@@ -226,13 +226,36 @@
           { name: "series", transform: [{ filter: "datum.highlight" }], mark: { type: "line", strokeWidth: 2 }, encoding: { detail: { field: "expert" }, color: color } },
           { name: "picked", transform: [{ filter: "datum.highlight && datum.picked" }], mark: { type: "point", filled: true, size: 22, opacity: 1 },
             encoding: { color: color, shape: { datum: picks, type: "nominal", scale: { range: ["circle"] }, legend: { title: null, symbolFillColor: MUTED, symbolStrokeColor: MUTED } } } },
-          { name: "hover", mark: { type: "point", filled: true, size: 70, opacity: 0 },
+          Object.assign({ name: "hover", mark: { type: "point", filled: true, size: 70, opacity: 0 },
             encoding: { tooltip: [
               { field: "expert" }, { field: "step", title: "env step" }, { field: "score", title: "router score", format: ".3f" },
               { field: "picked", title: picks }, { field: "mean", title: "mean score", format: ".3f" },
-            ] } },
+            ] } }, view.frames.length ? { params: [{ name: FRAME_STEP,
+              select: { type: "point", on: "pointerover", nearest: true, fields: ["step"], clear: false } }] } : {}),
         ]),
       });
+  }
+
+  // a camera task's trace: the frame beside the chart follows the step under the pointer (the
+  // point selection FRAME_STEP); a step whose frame was not kept shows the nearest earlier one
+  var FRAME_STEP = "frame_step";
+  function skillsFrame(el, view, vegaView) {
+    var fig = el.closest("section").querySelector("figure.frame"), img = fig && fig.querySelector("img[data-frame]");
+    if (!img || !view.frames.length) return;
+    var index = {};
+    view.steps.forEach(function (s, i) { index[s] = i; });
+    vegaView.addSignalListener(FRAME_STEP, function (_, value) {
+      var step = value && value.step;
+      if (Array.isArray(step)) step = step[0];
+      if (!(step in index)) return;
+      var i = index[step], j = i;
+      while (j > 0 && !view.frames[j]) j--;
+      if (!view.frames[j]) return;
+      img.src = "data:image/png;base64," + view.frames[j];
+      img.dataset.step = String(step);
+      img.alt = (view.frame_camera || "camera") + " at env step " + step;
+      fig.querySelector("figcaption b").textContent = String(step) + (j !== i ? " (frame of step " + view.steps[j] + ")" : "");
+    });
   }
 
   // -- jobs ----------------------------------------------------------------------------------------
@@ -266,6 +289,8 @@
 
   window.sdpCharts = {
     success: success, heatmap: heatmap, histogram: histogram, skills: skills, loss: loss,
+    // after a chart is drawn: chart name -> function (container, view JSON, Vega view)
+    after: { skills: skillsFrame },
     // for charts_library.js
     util: {
       INK: INK, MUTED: MUTED, RED: RED, GREY: GREY, TABLEAU: TABLEAU, CONFIG: CONFIG,

@@ -67,6 +67,8 @@
         if (!spec) { el.textContent = ""; return null; }
         return vegaEmbed(el, spec, EMBED).then(function (result) {
           el.vegaResult = result;
+          var after = window.sdpCharts.after[el.dataset.chart];
+          if (after) after(el, data, result.view);
           el.dataset.rendered = "true";
         });
       })
