@@ -8,7 +8,9 @@ import contextlib
 import json
 import math
 import os
+import signal
 import sys
+import threading
 from collections.abc import Iterator
 from enum import Enum
 from typing import Annotated, Any
@@ -193,10 +195,37 @@ def _eval_fields(progress: dict[str, Any]) -> str:
     return f"{succ}/{done} succeeded"
 
 
+@contextlib.contextmanager
+def _deferred_ctrl_c() -> Iterator[threading.Event]:
+    """Ctrl-C sets the yielded event instead of raising wherever the main thread happens to be.
+
+    A KeyboardInterrupt raised in the middle of an HTTP request or of a progress-bar redraw can leave
+    the connection pool or the bar's locks half-held, and the cancel request that follows then hangs.
+    The follower checks the event between polls and stops there. A second Ctrl-C raises at once.
+    Outside the main thread (no signal handlers there) the event is never set.
+    """
+    flag = threading.Event()
+    if threading.current_thread() is not threading.main_thread():
+        yield flag
+        return
+
+    def on_sigint(signum: int, frame: Any) -> None:
+        if flag.is_set():
+            raise KeyboardInterrupt
+        flag.set()
+
+    previous = signal.signal(signal.SIGINT, on_sigint)
+    try:
+        yield flag
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 def follow_job(client: Client, job_id: str, label: str, poll: float = 0.5) -> dict[str, Any]:
     """Show the job's progress until it ends and return the final job dict.
 
-    Ctrl-C stops following and offers to cancel the job; it then exits with code 130.
+    Ctrl-C stops following (at the next poll) and offers to cancel the job; it then exits with code
+    130.
     """
     columns = (
         TextColumn("[bold]{task.description}[/bold]"),
@@ -209,11 +238,13 @@ def follow_job(client: Client, job_id: str, label: str, poll: float = 0.5) -> di
     )
     info: dict[str, Any] = {"status": "queued"}
     try:
-        with Progress(*columns, console=console, transient=False) as bar:
+        with _deferred_ctrl_c() as interrupted, Progress(*columns, console=console, transient=False) as bar:
             row = bar.add_task(label, total=None, status="queued", total_text="?", extra="", eta_s=None)
 
             def update(job: dict[str, Any]) -> None:
                 nonlocal info
+                if interrupted.is_set():
+                    raise KeyboardInterrupt
                 info = job
                 p = job.get("progress") or {}
                 total = p.get("total_steps")
