@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import socket
@@ -21,6 +22,7 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import httpx
 import pytest
@@ -128,15 +130,14 @@ def learned(served: Served, lift_hdf5: Path) -> Learned:
     return Learned(res, lift_hdf5)
 
 
-@pytest.fixture(scope="session")
-def token_url(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+@contextlib.contextmanager
+def app_in_thread(settings: Any) -> Iterator[str]:
+    """The app factory under uvicorn in a thread, on a fresh migrated registry; yields its URL."""
     import uvicorn
 
     from service.app import create_app
     from service.db import upgrade
-    from service.settings import Settings
 
-    settings = Settings(data_dir=tmp_path_factory.mktemp("token") / "data", api_tokens=[TOKEN])
     settings.ensure_dirs()
     upgrade(settings.db_url)
     port = free_port()
@@ -152,3 +153,13 @@ def token_url(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     finally:
         server.should_exit = True
         thread.join(timeout=10)
+
+
+@pytest.fixture(scope="session")
+def token_url(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    from service.settings import Settings
+
+    with app_in_thread(
+        Settings(data_dir=tmp_path_factory.mktemp("token") / "data", api_tokens=[TOKEN])
+    ) as url:
+        yield url

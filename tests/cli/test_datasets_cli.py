@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import re
-import threading
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -13,7 +12,7 @@ import numpy as np
 import pytest
 
 from sdp.data.robomimic import read_demos
-from tests.cli.conftest import free_port, run_cli, wait_healthy
+from tests.cli.conftest import app_in_thread, run_cli
 from tests.sdp.data.lerobot_fixtures import (
     ACTION,
     ACTION_NAMES,
@@ -33,28 +32,10 @@ def plain(text: str) -> str:
 
 @pytest.fixture(scope="module")
 def api_url(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
-    import uvicorn
-
-    from service.app import create_app
-    from service.db import upgrade
     from service.settings import Settings
 
-    settings = Settings(data_dir=tmp_path_factory.mktemp("datasets-cli") / "data")
-    settings.ensure_dirs()
-    upgrade(settings.db_url)
-    port = free_port()
-    server = uvicorn.Server(
-        uvicorn.Config(create_app(settings), host="127.0.0.1", port=port, log_level="warning")
-    )
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    url = f"http://127.0.0.1:{port}"
-    try:
-        wait_healthy(url, 60, alive=thread.is_alive)
+    with app_in_thread(Settings(data_dir=tmp_path_factory.mktemp("datasets-cli") / "data")) as url:
         yield url
-    finally:
-        server.should_exit = True
-        thread.join(timeout=10)
 
 
 def test_help_explains_the_commands_and_options():
