@@ -81,15 +81,17 @@ class SparseDiffusionPolicy(nn.Module):
         return spec
 
     # -- observations -----------------------------------------------------------------------------
-    def obs_tensor(self, obs: dict[str, Tensor], task: str) -> Tensor:
-        """Concatenate the task's keys (extra keys ignored) -> (B, To, Do), normalised."""
+    def obs_tensor(self, obs: dict[str, Tensor], task: str, batch_size: int | None = None) -> Tensor:
+        """Concatenate the task's keys (extra keys ignored) -> (B, To, Do), normalised. A task with
+        cameras only gets an empty low-dim part of `batch_size` rows (None: the frames' batch)."""
         spec = self._check_task(task)
         obs = canonicalize_obs(obs)
         To = self.cfg.n_obs_steps
         parts = []
         if not spec.obs_dims:  # cameras only: an empty low-dim part, sized by the frames
-            B = self.image_tensors(obs, task)[spec.cameras[0]].shape[0]
-            return torch.zeros(B, To, 0, device=self.normalizers[task].obs_scale.device)
+            if batch_size is None:
+                batch_size = self.image_tensors(obs, task)[spec.cameras[0]].shape[0]
+            return torch.zeros(batch_size, To, 0, device=self.normalizers[task].obs_scale.device)
         for key, dim in spec.obs_dims.items():
             if key not in obs:
                 raise ObsError(
@@ -132,8 +134,10 @@ class SparseDiffusionPolicy(nn.Module):
 
     def inputs(self, obs: dict[str, Tensor], task: str) -> tuple[Tensor, dict[str, Tensor] | None]:
         """(normalised low-dim (B, To, Do), camera frames or None): what the denoiser takes."""
-        o, images = self.obs_tensor(obs, task), self.image_tensors(obs, task)
-        if images is not None and next(iter(images.values())).shape[0] != o.shape[0]:
+        images = self.image_tensors(obs, task)
+        batch = None if images is None else next(iter(images.values())).shape[0]
+        o = self.obs_tensor(obs, task, batch)  # the frames are checked and moved once
+        if batch is not None and batch != o.shape[0]:
             raise ObsError("camera and low-dim keys disagree on the batch size", self.tasks[task].cameras[0])
         return o, images
 

@@ -16,6 +16,7 @@ import json
 import os
 import subprocess
 import sys
+from collections.abc import Callable
 from typing import Any
 
 from sdp.data.types import DatasetError
@@ -46,25 +47,31 @@ def limit_memory(n_bytes: int) -> None:
     resource.setrlimit(resource.RLIMIT_AS, (n_bytes, n_bytes))
 
 
+def child_report(work: Callable[[], dict[str, Any]], memory_bytes: int | None, doing: str) -> int:
+    """The body of a child process's main: cap its memory, run `work`, and write its result (or
+    {"error", "field"} for a malformed input, or a memory report) as one JSON line; the exit code."""
+    if memory_bytes:
+        limit_memory(memory_bytes)
+    try:
+        out, code = work(), 0
+    except DatasetError as e:
+        out, code = {"error": str(e), "field": e.field}, EXIT_INVALID
+    except MemoryError:
+        limit = (memory_bytes or 0) / 2**20
+        out = {"error": f"{doing} needs more than {limit:.0f} MiB of memory", "field": "file"}
+        out["memory"], code = True, EXIT_MEMORY
+    sys.stdout.write(json.dumps(out) + "\n")
+    sys.stdout.flush()
+    return code
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m sdp.data.validate")
     ap.add_argument("file")
     ap.add_argument("--max-bytes", type=int, default=None)
     ap.add_argument("--memory-bytes", type=int, default=None)
     args = ap.parse_args(argv)
-    if args.memory_bytes:
-        limit_memory(args.memory_bytes)
-    try:
-        out, code = summary(args.file, args.max_bytes), 0
-    except DatasetError as e:
-        out, code = {"error": str(e), "field": e.field}, EXIT_INVALID
-    except MemoryError:
-        limit = (args.memory_bytes or 0) / 2**20
-        out = {"error": f"validating the file needs more than {limit:.0f} MiB of memory", "field": "file"}
-        out["memory"], code = True, EXIT_MEMORY
-    sys.stdout.write(json.dumps(out) + "\n")
-    sys.stdout.flush()
-    return code
+    return child_report(lambda: summary(args.file, args.max_bytes), args.memory_bytes, "validating the file")
 
 
 def validate_file(

@@ -25,7 +25,7 @@ from sdp.data.lerobot.episodes import parse_episodes
 from sdp.data.lerobot.reader import Progress, read_lerobot
 from sdp.data.robomimic import write_demos
 from sdp.data.types import DatasetError, DemoSet
-from sdp.data.validate import EXIT_INVALID, EXIT_MEMORY, limit_memory, run_child
+from sdp.data.validate import child_report, run_child
 
 
 def summary(demos: DemoSet) -> dict[str, Any]:
@@ -81,21 +81,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-bytes", type=int, default=None)
     ap.add_argument("--memory-bytes", type=int, default=None)
     args = ap.parse_args(argv)
-    if args.memory_bytes:
-        limit_memory(args.memory_bytes)
-    try:
+
+    def work() -> dict[str, Any]:
         episodes = parse_episodes(args.episodes) if args.episodes else None
         keys = parse_keys(args.keys) if args.keys else None
-        out, code = import_to_hdf5(args.source, args.out, episodes, keys, max_bytes=args.max_bytes), 0
-    except DatasetError as e:
-        out, code = {"error": str(e), "field": e.field}, EXIT_INVALID
-    except MemoryError:
-        limit = (args.memory_bytes or 0) / 2**20
-        out = {"error": f"importing the dataset needs more than {limit:.0f} MiB of memory", "field": "file"}
-        out["memory"], code = True, EXIT_MEMORY
-    sys.stdout.write(json.dumps(out) + "\n")
-    sys.stdout.flush()
-    return code
+        return import_to_hdf5(args.source, args.out, episodes, keys, max_bytes=args.max_bytes)
+
+    return child_report(work, args.memory_bytes, "importing the dataset")
 
 
 def parse_keys(text: str) -> dict[str, str]:
