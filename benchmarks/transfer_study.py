@@ -139,6 +139,32 @@ def _units() -> list[Unit]:
                 "default transfer from the default chain",
             )
         )
+    # FFN adapters (sdp/denoiser.py, FFNAdapter): bread from the same library as stack's arms, with
+    # and without them, and stack's adapter arm at twice the steps
+    t7 = {"norm_adapters": True, "encoder_hidden": 64}
+    u.append(Unit("bread/can-t7", "bread", "transfer", "can", steps, "t7 from can", stage_opts=t7))
+    u.append(
+        Unit(
+            "bread/can-t8-ffn",
+            "bread",
+            "transfer",
+            "can",
+            steps,
+            "t7 + FFN adapters (r=32) from can",
+            stage_opts={**t7, "ffn_adapter": 32},
+        )
+    )
+    u.append(
+        Unit(
+            "stack/t8-ffn-2k",
+            "stack",
+            "transfer",
+            "can",
+            2 * steps,
+            "t7 + FFN adapters (r=32), twice the steps",
+            stage_opts={**t7, "ffn_adapter": 32},
+        )
+    )
     for task in ("stack", "milk"):  # stack: not in the library; milk: can's sibling (same keys, own bin)
         u.append(Unit(f"{task}/scratch", task, "base", None, steps, "from scratch, same steps (the bar)"))
         arms = {
@@ -156,6 +182,11 @@ def _units() -> list[Unit]:
             "t7-norms-mlp": (
                 "t2 + norm adapters + MLP encoder (h=64)",
                 {"norm_adapters": True, "encoder_hidden": 64},
+                {},
+            ),
+            "t8-ffn": (
+                "t7 + FFN adapters (r=32)",
+                {"norm_adapters": True, "encoder_hidden": 64, "ffn_adapter": 32},
                 {},
             ),
         }

@@ -61,6 +61,9 @@ class TCDDenoiser(Denoiser):
     def task_norms(self, task: str) -> Tensor | None:
         return None  # TCD runs the shared norms for every task
 
+    def task_adapters(self, task: str) -> nn.ModuleList | None:
+        return None  # and its dense FFNs alone, as its `forward` does
+
     def forward(
         self,
         sample: Tensor,

@@ -28,6 +28,7 @@ class TaskSpec:
     env: str | None = None  # robosuite env name (or short task name), for evaluation; None: no simulator
     encoder_hidden: int = 0  # obs encoder: 0 = one linear map; h > 0 adds a residual MLP (Do -> h -> d)
     norm_adapters: bool = False  # own scale and shift after each of the trunk's LayerNorms (see denoiser.py)
+    ffn_adapter: int = 0  # r > 0: an own always-on MLP d -> r -> d beside each layer's MoE (see denoiser.py)
     action_names: list[str] | None = None  # one name per action dimension (None: unnamed)
     cameras: list[str] = field(default_factory=list)  # camera keys (`agentview_image`), uint8 H x W x 3
     image_size: tuple[int, int] = (84, 84)  # (H, W) of every camera's frames
@@ -52,6 +53,8 @@ class TaskSpec:
             raise ValueError(f"action_dim must be positive, got {self.action_dim}")
         if self.encoder_hidden < 0:
             raise ValueError(f"encoder_hidden must be >= 0, got {self.encoder_hidden}")
+        if self.ffn_adapter < 0:
+            raise ValueError(f"ffn_adapter must be >= 0, got {self.ffn_adapter}")
         if self.action_names is not None:
             self.action_names = [str(n) for n in self.action_names]
             if len(self.action_names) != self.action_dim:

@@ -17,7 +17,7 @@ from torch import Tensor, nn
 from sdp.config import ModelConfig, TaskSpec
 from sdp.kernels import ExpertTable
 from sdp.moe import MoELayer, RoutingRecord
-from sdp.nn import Attention, Linear, SinusoidalPosEmb
+from sdp.nn import Attention, Linear, Mish, SinusoidalPosEmb
 from sdp.vision import CameraEncoder, TaskVision
 
 
@@ -37,9 +37,19 @@ class ActionProjection(nn.Module):
         self.output = Linear(d, action_dim)
 
 
+class FFNAdapter(nn.Sequential):
+    """A task's own always-on feed-forward path beside one layer's MoE: d -> r -> d (Linear, Mish,
+    Linear). The output layer starts at zero, so a new adapter adds nothing until it trains."""
+
+    def __init__(self, d: int, r: int):
+        super().__init__(Linear(d, r), Mish(), Linear(r, d))
+        nn.init.zeros_(self[2].weight)  # its bias starts at zero too (sdp.nn.Linear)
+
+
 class ObsEncoder(Linear):
     """A task's own input modules: a linear map Do -> d, plus (hidden > 0) a residual MLP, plus
-    (n_norms > 0) norm adapters, plus (`vision`) its cameras' encoders.
+    (n_norms > 0) norm adapters, plus (n_adapters > 0) FFN adapters, plus (`vision`) its cameras'
+    encoders.
 
     With cameras, Do counts the camera features too: the linear map (and the MLP) see the normalised
     low-dim keys followed by each camera's keypoint features (sdp/vision.py), frame by frame.
@@ -53,6 +63,13 @@ class ObsEncoder(Linear):
     steer the action tokens' path (3 * n_layer + 1 norms, 2d numbers each: 3,328 on the default
     model), which routers and the obs encoder alone reach only through cross-attention. Tasks
     without them run the shared norms unchanged, so older tasks stay bit-identical.
+
+    FFN adapters (`adapters`, one FFNAdapter d -> r -> d per decoder layer, r = `TaskSpec.ffn_adapter`)
+    give the task a little capacity of its own beside the frozen experts: each layer's MoE sublayer
+    becomes x + moe(h) + adapter(h), h the (norm-adapted) ln3 output. Each costs 2 d r + r + d
+    numbers: 33,408 for 4 layers at r = 32 on the default model (d = 128). Their output layers start
+    at zero, so a new task's adapters change nothing until trained; tasks without them run exactly
+    the MoE sublayer they ran before.
 
     `action` (an ActionProjection, or None for a task of the trunk's action dimension) lives here
     so that it is saved, loaded, frozen and trained with the task's other own modules: it travels in
@@ -68,18 +85,23 @@ class ObsEncoder(Linear):
         n_norms: int = 0,
         action_dim: int = 0,
         vision: TaskVision | None = None,
+        n_adapters: int = 0,
+        adapter_width: int = 0,
     ):
         in_features += vision.feature_dim if vision is not None else 0
         super().__init__(in_features, out_features)
         self.vision = vision
         self.mlp: nn.Sequential | None = None
         if hidden > 0:
-            self.mlp = nn.Sequential(Linear(in_features, hidden), nn.Mish(), Linear(hidden, out_features))
+            self.mlp = nn.Sequential(Linear(in_features, hidden), Mish(), Linear(hidden, out_features))
             nn.init.zeros_(self.mlp[2].weight)
         self.norms: nn.Parameter | None = None
         if n_norms > 0:
             self.norms = nn.Parameter(torch.zeros(n_norms, 2, out_features))
         self.action = ActionProjection(action_dim, out_features) if action_dim > 0 else None
+        self.adapters: nn.ModuleList | None = None
+        if n_adapters > 0 and adapter_width > 0:
+            self.adapters = nn.ModuleList(FFNAdapter(out_features, adapter_width) for _ in range(n_adapters))
 
     def forward(
         self, x: Tensor, images: dict[str, Tensor] | None = None, shared: CameraEncoder | None = None
@@ -115,13 +137,17 @@ class DecoderBlock(nn.Module):
         aux: list[Tensor] | None,
         record: RoutingRecord | None,
         norms: Tensor | None = None,
+        adapter: FFNAdapter | None = None,
     ) -> Tensor:
-        """`norms` (3, 2, d): the task's norm adapters for ln1, ln2, ln3 (None: the shared norms)."""
+        """`norms` (3, 2, d): the task's norm adapters for ln1, ln2, ln3 (None: the shared norms);
+        `adapter`: the task's FFN adapter of this layer, beside the MoE (None: the MoE alone)."""
         h = adapt(self.ln1(x), norms, 0)
         x = x + self.drop(self.self_attn(h, h, self_mask))
         x = x + self.drop(self.cross_attn(adapt(self.ln2(x), norms, 1), mem, mem_mask))
-        x = x + self.drop(self.moe(adapt(self.ln3(x), norms, 2), task, aux, record))
-        return x
+        h = adapt(self.ln3(x), norms, 2)
+        if adapter is None:
+            return x + self.drop(self.moe(h, task, aux, record))
+        return x + self.drop(self.moe(h, task, aux, record) + adapter(h))
 
     def step(
         self,
@@ -131,6 +157,7 @@ class DecoderBlock(nn.Module):
         cond: Condition,
         norms: Tensor | None,
         table: ExpertTable | None,
+        adapter: FFNAdapter | None = None,
     ) -> Tensor:
         """Inference: `forward` with the cross-attention keys and values given, mem_kv (B, 1+To, 2d),
         and the MoE's candidates checked once per chunk (`table`; None: the layer's own path)."""
@@ -139,9 +166,11 @@ class DecoderBlock(nn.Module):
         x = x + self.cross_attn.attend(adapt(self.ln2(x), norms, 1), mem_kv, cond.mem_bias)
         h = adapt(self.ln3(x), norms, 2)
         if table is None:
-            return x + self.moe(h, task, None, cond.record)
-        B, T, d = h.shape
-        return x + self.moe.infer(h.reshape(B * T, d), task, table, None, cond.record).view(B, T, d)
+            y = self.moe(h, task, None, cond.record)  # (B, H, d)
+        else:
+            B, T, d = h.shape
+            y = self.moe.infer(h.reshape(B * T, d), task, table, None, cond.record).view(B, T, d)
+        return x + y if adapter is None else x + (y + adapter(h))
 
 
 @dataclass
@@ -155,6 +184,7 @@ class Condition:
     norms: Tensor | None  # the task's norm adapters, (3 n_layer + 1, 2, d), or None
     moe_tables: list[ExpertTable | None]  # per layer: the MoE's candidates for the native kernel
     record: RoutingRecord | None = None
+    adapters: nn.ModuleList | None = None  # the task's FFN adapters, one per layer, or None
 
 
 def additive(mask: Tensor) -> Tensor:
@@ -179,7 +209,7 @@ class Denoiser(nn.Module):
         self.pos_emb = nn.Parameter(torch.randn(1, H, d) * 0.02)
         self.time_emb = SinusoidalPosEmb(d)
         self.cond_pos_emb = nn.Parameter(torch.randn(1, 1 + To, d) * 0.02)
-        self.cond_encoder = nn.Sequential(Linear(d, 4 * d), nn.Mish(), Linear(4 * d, d))
+        self.cond_encoder = nn.Sequential(Linear(d, 4 * d), Mish(), Linear(4 * d, d))
         self.blocks = nn.ModuleList(DecoderBlock(cfg) for _ in range(cfg.n_layer))
         self.ln_f = nn.LayerNorm(d)
         self.head = Linear(d, cfg.action_dim)
@@ -203,7 +233,16 @@ class Denoiser(nn.Module):
         n_norms = 3 * self.cfg.n_layer + 1 if spec.norm_adapters else 0
         own_action = spec.action_dim if spec.action_dim != self.cfg.action_dim else 0
         vision = TaskVision(spec, self.cfg) if spec.cameras else None
-        enc = ObsEncoder(spec.obs_dim, self.cfg.n_emb, spec.encoder_hidden, n_norms, own_action, vision)
+        enc = ObsEncoder(
+            spec.obs_dim,
+            self.cfg.n_emb,
+            spec.encoder_hidden,
+            n_norms,
+            own_action,
+            vision,
+            n_adapters=self.cfg.n_layer if spec.ffn_adapter > 0 else 0,
+            adapter_width=spec.ffn_adapter,
+        )
         self.obs_encoders[spec.name] = enc
         return enc
 
@@ -214,6 +253,9 @@ class Denoiser(nn.Module):
 
     def task_norms(self, task: str) -> Tensor | None:
         return self.obs_encoders[task].norms
+
+    def task_adapters(self, task: str) -> nn.ModuleList | None:
+        return self.obs_encoders[task].adapters
 
     def action_in(self, sample: Tensor, task: str) -> Tensor:
         """(B, H, Da) noisy actions -> (B, H, d) tokens: the task's own projection, else the trunk's."""
@@ -262,16 +304,18 @@ class Denoiser(nn.Module):
             self.task_norms(task),
             tables,
             record,
+            self.task_adapters(task),
         )
 
     def step(self, sample: Tensor, i: int, cond: Condition) -> Tensor:
         """Inference: the predicted noise (B, H, Da) for sample (B, H, Da) at the chunk's i-th step;
         the same function as `forward` at that step's timestep."""
         x = self.action_in(sample, cond.task) + self.pos_emb  # (B, H, d)
-        norms = cond.norms
+        norms, adapters = cond.norms, cond.adapters
         for n, block in enumerate(self.blocks):
             blk = None if norms is None else norms[3 * n : 3 * n + 3]
-            x = block.step(x, cond.mem_kv[i][n], cond.task, cond, blk, cond.moe_tables[n])
+            ad = None if adapters is None else adapters[n]
+            x = block.step(x, cond.mem_kv[i][n], cond.task, cond, blk, cond.moe_tables[n], ad)
         return self.action_out(adapt(self.ln_f(x), norms, -1), cond.task)  # (B, H, Da)
 
     # -- training (and any single call) -----------------------------------------------------------
@@ -291,11 +335,12 @@ class Denoiser(nn.Module):
         t_tok = self.time_emb(timestep).unsqueeze(1).to(x.dtype)  # (B, 1, d)
         enc = self.obs_encoders[task]
         o_tok = enc(obs, images, self.vision)  # (B, To, d)
-        norms = enc.norms  # (3 n_layer + 1, 2, d) or None
+        norms, adapters = enc.norms, enc.adapters  # (3 n_layer + 1, 2, d) or None; n_layer or None
         mem = self.cond_encoder(
             self.drop(torch.cat([t_tok, o_tok], dim=1) + self.cond_pos_emb)
         )  # (B, 1+To, d)
         for n, block in enumerate(self.blocks):
             blk = None if norms is None else norms[3 * n : 3 * n + 3]
-            x = block(x, mem, task, self.self_mask, self.mem_mask, aux, record, blk)
+            ad = None if adapters is None else adapters[n]
+            x = block(x, mem, task, self.self_mask, self.mem_mask, aux, record, blk, ad)
         return self.action_out(adapt(self.ln_f(x), norms, -1), task)  # (B, H, Da)

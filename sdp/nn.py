@@ -10,6 +10,7 @@ weight broadcast, no copy), and in the MoE each routed row is its own entry: an 
 same kernel whatever else is in the batch. Where the native kernels build (sdp.kernels), inference
 runs linear layers, attention and the MoE through them instead: each row with its own fixed sequence
 of operations, exact by construction. LayerNorm, softmax and top-k work per row already.
+Elementwise activations with transcendentals (Mish) are not, as torch computes them: see `Mish`.
 """
 
 from __future__ import annotations
@@ -22,6 +23,8 @@ from torch import Tensor, nn
 from sdp import kernels
 
 ALIGN = 16  # floats (64 bytes): row strides are padded to this, see rows_matmul
+VEC_STEP = 32  # floats: torch's elementwise CPU loop step (2 vectors of 16 on AVX-512, 4 of 8 on AVX2)
+GRAIN = 32768  # elements: up to this many, torch runs an elementwise op on one thread (at::GRAIN_SIZE)
 
 
 def _pad_last(t: Tensor, n: int) -> Tensor:
@@ -85,6 +88,37 @@ class Linear(nn.Module):
 
     def extra_repr(self) -> str:
         return f"in={self.in_features}, out={self.out_features}, bias={self.bias is not None}"
+
+
+def mish_rows(x: Tensor) -> Tensor:
+    """mish(x) (..., N) with every element on torch's vector path, whatever the batch.
+
+    torch's elementwise CPU loop takes VEC_STEP elements at a time and finishes the last fewer with
+    scalar code, whose tanh/log1p/exp round differently; above GRAIN elements it splits the tensor
+    between threads, each chunk with its own scalar tail. So an element's bits depended on its flat
+    position, i.e. on how many requests shared the batch: a (B, 10, 8) activation differed for
+    every request between B = 1 and B = 6. Here each row is zero-padded to a multiple of VEC_STEP and
+    the flat tensor goes through in pieces of at most GRAIN elements: no element meets a tail. Rows
+    whose width is a multiple of VEC_STEP in a tensor of at most GRAIN elements (the default model's
+    MLPs at serving batch sizes) take torch's own call unchanged, bit for bit.
+    """
+    N = x.shape[-1]
+    Np = -(-N // VEC_STEP) * VEC_STEP
+    if Np == N and x.numel() <= GRAIN:
+        return nn.functional.mish(x)
+    flat = _pad_last(x, Np).reshape(-1)  # (rows * Np,), a multiple of VEC_STEP
+    y = torch.cat([nn.functional.mish(c) for c in flat.split(GRAIN)]).view(*x.shape[:-1], Np)
+    return y if Np == N else y[..., :N]
+
+
+class Mish(nn.Module):
+    """nn.Mish whose result does not depend on the batch at inference (`mish_rows`); training (grad
+    enabled) and other devices run torch's Mish as it is, as Linear runs plain GEMMs."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        if torch.is_grad_enabled() or x.device.type != "cpu":
+            return nn.functional.mish(x)
+        return mish_rows(x)
 
 
 class SinusoidalPosEmb(nn.Module):

@@ -126,6 +126,7 @@ def run_stage(
     warm_start: bool = True,
     encoder_hidden: int | None = None,
     norm_adapters: bool | None = None,
+    ffn_adapter: int | None = None,
 ) -> StageResult:
     """Add the task(s) in `demos` to `policy` for `stage`, train, compute usage, and package it all.
 
@@ -135,7 +136,9 @@ def run_stage(
     transfer only) the task gets its own LayerNorm scales and shifts (see sdp/denoiser.py).
     `encoder_hidden` > 0 adds a residual MLP to the new task's observation encoder (default:
     TRANSFER_ENCODER_HIDDEN for transfer, OWN_ACTION_ENCODER_HIDDEN for a continual stage of a task
-    whose action dim is not the trunk's, none otherwise).
+    whose action dim is not the trunk's, none otherwise). `ffn_adapter` r > 0 gives the new task an
+    always-on MLP d -> r -> d beside each layer's MoE (sdp/denoiser.py, FFNAdapter; default None:
+    none, for every stage, until transfer_study.md's t8 arms say whether transfer should get them).
 
     `on_checkpoint(step, policy)` runs with the EMA weights at every validation point, and with
     `checkpoint_every` > 0 also at step 0 and every that many steps (sdp.train.train).
@@ -144,6 +147,8 @@ def run_stage(
     half-trained, and nothing has been registered anywhere.
     """
     stage = Stage(stage)
+    if ffn_adapter is not None and ffn_adapter < 0:  # set on the spec after its checks ran
+        raise ValueError(f"ffn_adapter must be >= 0, got {ffn_adapter}")
     if norm_adapters is None:
         norm_adapters = stage is Stage.TRANSFER
     specs, train_sets, val_sets, norms = [], {}, {}, {}
@@ -155,6 +160,7 @@ def run_stage(
             hidden = TRANSFER_ENCODER_HIDDEN if stage is Stage.TRANSFER else 0
             hidden = OWN_ACTION_ENCODER_HIDDEN if other_arm else hidden
         spec.encoder_hidden, spec.norm_adapters = hidden, norm_adapters
+        spec.ffn_adapter = 0 if ffn_adapter is None else ffn_adapter
         tr, va, norm = prepare(spec, d, policy.cfg, train_cfg.val_fraction, train_cfg.seed)
         specs.append(spec)
         train_sets[name], norms[name] = tr, norm

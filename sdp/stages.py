@@ -11,6 +11,9 @@ A task whose action dimension is not the trunk's has its own action projections 
 d -> Da: sdp/denoiser.py, ActionProjection) inside its obs encoder, so they train with it in
 continual and transfer stages, and the trunk's shared `input_emb` and `head` stay frozen.
 
+The task's own adapters (norm adapters, FFN adapters) live in its obs encoder too, so "the task's
+obs encoder" in the table includes them, in every stage that has them.
+
 A router's candidates are the banks that exist when it is made, plus its stage's own bank, so no
 later stage can change an older task's actions.
 
@@ -20,6 +23,11 @@ Transfer, as `sdp.pipeline.run_stage` runs it (the service's `mode=transfer`):
   and a shift per channel after each of the trunk's 3 n_layer + 1 LayerNorms), nothing else:
   24,128 of 3.87M parameters (0.62%) for stack on the default model (docs/transfer_study.md
   measured each part);
+- with `ffn_adapter` r > 0 (run_stage's argument; off by default for now), also trains an
+  always-on MLP d -> r -> d of the task's own beside each layer's MoE (sdp/denoiser.py,
+  FFNAdapter), meant to add the capacity the frozen experts lack (transfer's BC loss stays above
+  scratch's): 2 d r + r + d per layer, 33,408 at r = 32 on the default model, which makes stack's
+  transfer 57,536 of 3.90M (1.47%);
 - starts them from the most similar task in the library (sdp/transfer.py: the encoder rows of the
   shared observation keys, the router scores, the action range), so a sibling task begins as its
   source's policy;

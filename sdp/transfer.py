@@ -18,7 +18,10 @@ transfer stage starts from the *source* task:
   whose action dimension differs from the source's acts through its own action projections
   (sdp/denoiser.py, ActionProjection), which train from their fresh initialisation: its action
   range stays its own. A source of the same other arm (both with own projections of one dimension)
-  hands over its projections too.
+  hands over its projections too;
+- FFN adapters (sdp/denoiser.py, FFNAdapter) are the source's when both tasks have them at the same
+  width r; otherwise the new task's start at zero output (nothing to copy), and a source with
+  trained adapters is then matched only up to what its adapters add.
 
 With identical observation keys (e.g. PickPlaceMilk after PickPlaceCan) the new task starts as the
 source's policy; training then only has to learn what differs.
@@ -99,6 +102,12 @@ def warm_start_from(policy: SparseDiffusionPolicy, task: str, source: str) -> No
         widen_action_range(new_norm, src_norm)
         if enc.action is not None and src_enc.action is not None:  # the same other arm: its projections
             enc.action.load_state_dict(src_enc.action.state_dict())
+    if (
+        enc.adapters is not None
+        and src_enc.adapters is not None
+        and new_spec.ffn_adapter == src_spec.ffn_adapter
+    ):
+        enc.adapters.load_state_dict(src_enc.adapters.state_dict())
 
 
 def _warm_start_cameras(policy: SparseDiffusionPolicy, task: str, source: str) -> None:

@@ -38,6 +38,12 @@ def test_task_spec_validation_and_aliases() -> None:
         TaskSpec("t", {"object": 1, "object-state": 1})
     with pytest.raises(ValueError, match="at least one"):
         TaskSpec("t", {})
+    with pytest.raises(ValueError, match="ffn_adapter must be >= 0"):
+        TaskSpec("t", {"x": 1}, ffn_adapter=-1)
+    adapted = TaskSpec("t", {"x": 1}, ffn_adapter=32)
+    assert TaskSpec.from_dict(adapted.to_dict()) == adapted
+    old = {k: v for k, v in adapted.to_dict().items() if k != "ffn_adapter"}  # written before the field
+    assert TaskSpec.from_dict(old).ffn_adapter == 0
 
 
 def test_train_config_rejects_bad_values() -> None:

@@ -5,7 +5,9 @@ from __future__ import annotations
 import pytest
 import torch
 
-from sdp.config import ModelConfig
+from sdp import kernels
+from sdp.config import ModelConfig, TaskSpec
+from sdp.data.synthetic import OBS_DIMS
 from sdp.policy import ObsError, SparseDiffusionPolicy
 from sdp.stages import Stage, add_task
 from tests.sdp.conftest import make_task
@@ -19,10 +21,24 @@ def policy(small_cfg: ModelConfig) -> SparseDiffusionPolicy:
     return pol
 
 
-def obs(pol: SparseDiffusionPolicy, B: int, seed: int = 0) -> dict[str, torch.Tensor]:
+@pytest.fixture
+def adapted(policy: SparseDiffusionPolicy) -> SparseDiffusionPolicy:
+    """`policy` plus a transfer task "b" with norm and FFN adapters, all of them nonzero (as trained)."""
+    spec = TaskSpec("b", dict(OBS_DIMS), norm_adapters=True, encoder_hidden=8, ffn_adapter=8)
+    add_task(policy, spec, Stage.TRANSFER, {"b": policy.normalizers["a"]})
+    enc = policy.denoiser.obs_encoders["b"]
+    assert enc.adapters is not None and len(enc.adapters) == policy.cfg.n_layer
+    g = torch.Generator().manual_seed(11)
+    with torch.no_grad():
+        for p in (*enc.adapters.parameters(), enc.norms):
+            p.copy_(torch.randn(p.shape, generator=g) * 0.1)
+    return policy
+
+
+def obs(pol: SparseDiffusionPolicy, B: int, seed: int = 0, task: str = "a") -> dict[str, torch.Tensor]:
     g = torch.Generator().manual_seed(seed)
     return {
-        k: torch.randn(B, pol.cfg.n_obs_steps, d, generator=g) for k, d in pol.tasks["a"].obs_dims.items()
+        k: torch.randn(B, pol.cfg.n_obs_steps, d, generator=g) for k, d in pol.tasks[task].obs_dims.items()
     }
 
 
@@ -36,16 +52,29 @@ def test_shapes_and_seed_determinism(policy: SparseDiffusionPolicy) -> None:
     assert torch.equal(a1, a2) and not torch.equal(a1, a3)
 
 
-def test_batched_equals_alone(policy: SparseDiffusionPolicy) -> None:
+def check_batched_equals_alone(policy: SparseDiffusionPolicy, task: str) -> None:
     B = 6
-    o = obs(policy, B)
+    o = obs(policy, B, task=task)
     noise = torch.randn(
         B, policy.cfg.horizon, policy.cfg.action_dim, generator=torch.Generator().manual_seed(3)
     )
-    together = policy.predict_action(o, "a", noise=noise)
+    together = policy.predict_action(o, task, noise=noise)
     for i in range(B):
-        alone = policy.predict_action({k: v[i : i + 1] for k, v in o.items()}, "a", noise=noise[i : i + 1])
+        alone = policy.predict_action({k: v[i : i + 1] for k, v in o.items()}, task, noise=noise[i : i + 1])
         assert torch.equal(alone[0], together[i]), i
+
+
+def test_batched_equals_alone(policy: SparseDiffusionPolicy) -> None:
+    check_batched_equals_alone(policy, "a")
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_batched_equals_alone_for_a_task_with_ffn_and_norm_adapters(
+    adapted: SparseDiffusionPolicy, native: bool, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    if not native:  # the torch fallback (rows_matmul), where the native kernels are not built
+        monkeypatch.setattr(kernels, "ENABLED", set())
+    check_batched_equals_alone(adapted, "b")
 
 
 def test_extra_keys_are_ignored_and_object_state_is_accepted(policy: SparseDiffusionPolicy) -> None:
@@ -111,19 +140,37 @@ def test_batched_equals_alone_on_the_default_model_at_any_batch_size() -> None:
             assert torch.equal(together[32], alone[1][0])
 
 
-def test_predict_action_is_the_denoiser_at_each_ddim_step(policy: SparseDiffusionPolicy) -> None:
-    """predict_action computes the memory once per chunk (sdp.denoiser.Condition); it is the same
-    function as calling the denoiser's training-time forward at every step."""
-    o = obs(policy, 3)
+def check_step_is_forward(policy: SparseDiffusionPolicy, task: str) -> None:
+    o = obs(policy, 3, task=task)
     noise = torch.randn(
         3, policy.cfg.horizon, policy.cfg.action_dim, generator=torch.Generator().manual_seed(7)
     )
-    fast = policy.predict_action(o, "a", noise=noise)
+    fast = policy.predict_action(o, task, noise=noise)
     cfg, x = policy.cfg, noise.clone()
-    ot = policy.obs_tensor(o, "a")
+    ot = policy.obs_tensor(o, task)
     with torch.enable_grad():  # the training path: plain GEMMs, SDPA, grouped experts
         for t in policy.schedule.ddim_timesteps(cfg.num_inference_steps):
-            eps = policy.denoiser(x, torch.full((3,), t), ot, "a").detach()
+            eps = policy.denoiser(x, torch.full((3,), t), ot, task).detach()
             x = policy.schedule.ddim_step(eps, t, x, cfg.num_inference_steps)
-    ref = policy.normalizers["a"].unnormalize_action(x)[:, cfg.n_obs_steps - 1 :][:, : cfg.n_action_steps]
+    ref = policy.normalizers[task].unnormalize_action(x)[:, cfg.n_obs_steps - 1 :][:, : cfg.n_action_steps]
     torch.testing.assert_close(fast, ref, atol=1e-4, rtol=1e-4)
+
+
+def test_predict_action_is_the_denoiser_at_each_ddim_step(policy: SparseDiffusionPolicy) -> None:
+    """predict_action computes the memory once per chunk (sdp.denoiser.Condition); it is the same
+    function as calling the denoiser's training-time forward at every step."""
+    check_step_is_forward(policy, "a")
+
+
+def test_predict_action_is_the_denoiser_for_a_task_with_ffn_and_norm_adapters(
+    adapted: SparseDiffusionPolicy,
+) -> None:
+    """The adapters reach the inference path through sdp.denoiser.Condition, the training path
+    through the task's encoder: the same function either way, and they change the actions."""
+    check_step_is_forward(adapted, "b")
+    o = obs(adapted, 3, task="b")
+    noise = torch.randn(3, adapted.cfg.horizon, adapted.cfg.action_dim)
+    with_adapters = adapted.predict_action(o, "b", noise=noise)
+    enc = adapted.denoiser.obs_encoders["b"]
+    enc.adapters = None
+    assert not torch.allclose(adapted.predict_action(o, "b", noise=noise), with_adapters, atol=1e-3)

@@ -89,7 +89,30 @@ def test_requires_grad_matches_the_stage_table(small_cfg: ModelConfig) -> None:
     assert layer.routers["c"].candidates == [0, 1, 2, 3, 4, 5]
 
 
-def test_transfer_trains_under_two_percent_on_the_default_config() -> None:
+def test_a_transfer_with_ffn_adapters_trains_its_routers_and_obs_encoder_only(small_cfg: ModelConfig) -> None:
+    policy = SparseDiffusionPolicy(small_cfg)
+    spec, _, norm = make_task("a", 0, small_cfg)
+    add_task(policy, spec, Stage.BASE, {"a": norm})
+    spec = TaskSpec("c", dict(OBS_DIMS), norm_adapters=True, encoder_hidden=16, ffn_adapter=8)
+    add_task(policy, spec, Stage.TRANSFER, {"c": norm})
+    enc = "denoiser.obs_encoders.c"
+    expected = {f"denoiser.blocks.{n}.moe.routers.c.weight" for n in range(small_cfg.n_layer)}
+    expected |= {f"{enc}.weight", f"{enc}.bias", f"{enc}.norms"}
+    expected |= {f"{enc}.mlp.{i}.{w}" for i in (0, 2) for w in ("weight", "bias")}
+    expected |= {
+        f"{enc}.adapters.{n}.{i}.{w}"
+        for n in range(small_cfg.n_layer)
+        for i in (0, 2)
+        for w in ("weight", "bias")
+    }
+    assert trainable_names(policy) == expected
+    d, r = small_cfg.n_emb, 8
+    adapters = sum(p.numel() for p in policy.denoiser.obs_encoders["c"].adapters.parameters())
+    assert adapters == small_cfg.n_layer * (2 * d * r + r + d)
+
+
+@pytest.mark.parametrize("ffn_adapter", [0, 32])
+def test_transfer_trains_under_two_percent_on_the_default_config(ffn_adapter: int) -> None:
     cfg = ModelConfig()
     policy = SparseDiffusionPolicy(cfg)
     obs_dims = {"object": 10, "robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2}  # lift
@@ -97,7 +120,11 @@ def test_transfer_trains_under_two_percent_on_the_default_config() -> None:
         dims = dict(obs_dims, object={"lift": 10, "can": 14, "stack": 23}[name])
         transfer = stage is Stage.TRANSFER  # as run_stage makes it
         spec = TaskSpec(
-            name, dims, norm_adapters=transfer, encoder_hidden=TRANSFER_ENCODER_HIDDEN if transfer else 0
+            name,
+            dims,
+            norm_adapters=transfer,
+            encoder_hidden=TRANSFER_ENCODER_HIDDEN if transfer else 0,
+            ffn_adapter=ffn_adapter if transfer else 0,
         )
         add_task(policy, spec, stage, {name: Normalizer(spec.obs_dim, spec.action_dim)})
     counts = policy.param_counts("stack")
@@ -105,7 +132,9 @@ def test_transfer_trains_under_two_percent_on_the_default_config() -> None:
     print(f"transfer: {counts['trainable']:,} trainable of {counts['total']:,} total ({share:.3%})")
     assert share <= 0.02  # the ceiling; sdp/pipeline.py says why it is above the 0.5% aim
     routers, encoder, mlp, norms = 4 * 128 * 12, (32 + 1) * 128, (32 + 1) * 64 + (64 + 1) * 128, 13 * 2 * 128
-    assert counts["trainable"] == routers + encoder + mlp + norms
+    adapters = 4 * (2 * 128 * ffn_adapter + ffn_adapter + 128) if ffn_adapter else 0  # 33,408 at r = 32
+    assert counts["trainable"] == routers + encoder + mlp + norms + adapters
+    assert counts["trainable"] == {0: 24_128, 32: 57_536}[ffn_adapter]  # the numbers sdp/stages.py quotes
     assert counts["active"] < counts["total"]
 
 

@@ -147,3 +147,94 @@ def test_mlp_encoder_and_norm_adapters_start_neutral_train_alone_and_round_trip(
     assert torch.equal(
         again.predict_action(raw, "c", noise=noise), policy.predict_action(raw, "c", noise=noise)
     )
+
+
+def test_ffn_adapters_start_neutral_train_alone_and_round_trip(small_cfg: ModelConfig, tmp_path) -> None:
+    """A new task's FFN adapters add exactly nothing until trained (zero output layer); training
+    moves them and nothing of an older task; the obs_encoder artifact carries them (build_policy,
+    a bundle and the benchmarks' snapshot all give back the same bits)."""
+    import io
+
+    from benchmarks.tables import snapshot
+    from sdp.artifacts import build_policy, export_experts, export_task, export_trunk, load
+    from sdp.bundle import load_bundle, write_bundle
+
+    policy = SparseDiffusionPolicy(small_cfg)
+    run_stage(policy, "base", {"a": synthetic_demos(0, 5, 30)}, FAST)
+    # two warm-started twins of "a", one with adapters: the same parameters but for the adapters
+    for name, r in (("plain", 0), ("ffn", 8)):
+        add_task(
+            policy,
+            TaskSpec(name, dict(OBS_DIMS), ffn_adapter=r),
+            Stage.TRANSFER,
+            {name: policy.normalizers["a"]},
+        )
+        warm_start_from(policy, name, "a")
+    assert policy.denoiser.obs_encoders["plain"].adapters is None
+    raw, noise = obs_for(policy, "a"), torch.randn(3, small_cfg.horizon, small_cfg.action_dim)
+    assert torch.equal(
+        policy.predict_action(raw, "ffn", noise=noise), policy.predict_action(raw, "plain", noise=noise)
+    )
+    olds = ("a", "plain", "ffn")
+    before = {t: act(policy, t) for t in olds}
+    frozen = {n: p.detach().clone() for n, p in policy.named_parameters()}
+    res = run_stage(policy, "transfer", {"c": synthetic_demos(2, 5, 30)}, FAST, ffn_adapter=8)
+    assert policy.tasks["c"].ffn_adapter == 8
+    enc = policy.denoiser.obs_encoders["c"]
+    assert enc.adapters is not None and len(enc.adapters) == small_cfg.n_layer
+    assert all(a[2].weight.abs().sum() > 0 for a in enc.adapters)  # trained away from zero
+    trainable = {n for n, p in policy.named_parameters() if p.requires_grad}
+    assert {f"denoiser.obs_encoders.c.adapters.{n}.2.weight" for n in range(small_cfg.n_layer)} <= trainable
+    assert all(".c." in n or n.endswith(".c") for n in trainable)
+    for n, p in policy.named_parameters():
+        if n in frozen:
+            assert torch.equal(p, frozen[n]), n
+    assert all(torch.equal(act(policy, t), before[t]) for t in olds)
+    assert res.outputs.tasks[0].params["trainable"] == sum(
+        p.numel() for n, p in policy.named_parameters() if n in trainable
+    )
+    # the obs_encoder artifact holds the adapters; every way back gives the same bits
+    task_art = export_task(policy, "c")
+    stored = load(task_art.obs_encoder)
+    for k, v in enc.adapters.state_dict().items():
+        assert torch.equal(stored[f"adapters.{k}"], v), k
+    g = torch.Generator().manual_seed(5)
+    raw = obs_for(policy, "c")
+    noise = torch.randn(3, small_cfg.horizon, small_cfg.action_dim, generator=g)
+    want = policy.predict_action(raw, "c", noise=noise)
+    trunk, experts = export_trunk(policy), export_experts(policy)
+    again = build_policy(small_cfg, trunk, experts, [task_art])
+    assert again.tasks["c"].ffn_adapter == 8
+    assert torch.equal(again.predict_action(raw, "c", noise=noise), want)
+    snapshot.save(policy, tmp_path / "snap")
+    snap = snapshot.load(tmp_path / "snap")
+    assert torch.equal(snap.predict_action(raw, "c", noise=noise), want)
+    assert all(
+        torch.equal(
+            snap.predict_action(obs_for(snap, t), t, noise=noise),
+            policy.predict_action(obs_for(policy, t), t, noise=noise),
+        )
+        for t in olds
+    )
+    buf = io.BytesIO()
+    write_bundle(buf, small_cfg, trunk, experts, task_art)
+    buf.seek(0)
+    bundled = load_bundle(buf).policy
+    assert torch.equal(bundled.predict_action(raw, "c", noise=noise), want)
+
+
+def test_warm_start_copies_ffn_adapters_of_the_same_width_only(small_cfg: ModelConfig) -> None:
+    policy = trained_base(small_cfg)
+    for name, r in (("src", 8), ("same", 8), ("other", 4)):
+        spec = TaskSpec(name, dict(OBS_DIMS), ffn_adapter=r)
+        add_task(policy, spec, Stage.TRANSFER, {name: policy.normalizers["a"]})
+    src = policy.denoiser.obs_encoders["src"].adapters
+    with torch.no_grad():
+        for p in src.parameters():
+            p.normal_(0, 0.1)  # as if trained
+    warm_start_from(policy, "same", "src")
+    warm_start_from(policy, "other", "src")
+    same = policy.denoiser.obs_encoders["same"].adapters.state_dict()
+    assert all(torch.equal(v, src.state_dict()[k]) for k, v in same.items())
+    other = policy.denoiser.obs_encoders["other"].adapters
+    assert all(not a[2].weight.any() and not a[2].bias.any() for a in other)  # still zero output
