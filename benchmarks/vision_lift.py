@@ -2,7 +2,7 @@
 from cameras as a continual stage, with lift bit-identical after it.
 
     .venv/bin/python benchmarks/vision_lift.py [--demos 100] [--steps 3000] [--episodes 50] [--size 84]
-        [--encoder cnn|resnet18] [--batch 256] [--data-dir benchmarks/results/vision_lift]
+        [--encoder cnn|resnet18] [--width 16] [--batch 256] [--only render] [--data-dir DIR]
 
 Phases, each timed: render (scripted demos recorded with both cameras, sdp.sim.scripted with
 sdp.sim.cameras, the default render speed-ups), train (a learn job on `sdp serve`: the task observes
@@ -10,7 +10,8 @@ agentview_image, robot0_eye_in_hand_image, robot0_eef_pos, robot0_eef_quat, robo
 no object state), evaluate (an evaluate job: robosuite rollouts rendering the task's cameras).
 Then can the same way as a continual stage, and lift evaluated again on the same seeds.
 
-Writes <data-dir>/vision_lift.json: wall times, training samples/s, success rates with Wilson 95%
+Writes <data-dir>/vision_lift.json (default paper-work/vision_lift), and at the end a copy in
+benchmarks/results/vision_lift.json: wall times, training samples/s, success rates with Wilson 95%
 intervals, each evaluation's rendering share, and the continual stage's golden check. The data dir
 keeps the demos and the registry: a second run reuses the demo files.
 """
@@ -94,40 +95,66 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=50, help="evaluation episodes per task")
     ap.add_argument("--size", type=int, default=84, help="camera frames are size x size")
     ap.add_argument("--encoder", default="cnn", choices=["cnn", "resnet18"])
+    ap.add_argument(
+        "--width", type=int, default=None, help="channels of the cnn's first conv (default: ModelConfig's)"
+    )
     ap.add_argument("--batch", type=int, default=256)
     ap.add_argument("--max-steps", type=int, default=None, help="episode step cap (default: the task's)")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--data-dir", type=Path, default=ROOT / "benchmarks" / "results" / "vision_lift")
+    ap.add_argument("--only", choices=["render"], help="stop after this phase")
+    ap.add_argument("--data-dir", type=Path, default=ROOT / "paper-work" / "vision_lift")
     args = ap.parse_args()
     d = args.data_dir
     d.mkdir(parents=True, exist_ok=True)
-    report: dict[str, Any] = {"args": {k: str(v) for k, v in vars(args).items()}, "keys": KEYS}
-    report["render"] = {
-        t: render(t, args.demos, args.size, d / f"{t}_im{args.size}.hdf5", args.seed) for t in ("lift", "can")
-    }
+    out = d / "vision_lift.json"
+    # Resumable: every finished phase is saved at once, and a rerun skips the phases already in the file
+    # (the registry lives in <data-dir>/service, so the tasks learnt so far are still there).
+    report: dict[str, Any] = json.loads(out.read_text()) if out.exists() else {}
+    report.update(args={k: str(v) for k, v in vars(args).items()}, keys=KEYS)
+
+    def phase(path: tuple[str, str], fn: Any) -> None:
+        section = report.setdefault(path[0], {})
+        if path[1] in section:
+            print(f"{path[0]} {path[1]}: done before, kept")
+            return
+        section[path[1]] = fn()
+        out.write_text(json.dumps(report, indent=2))
+
+    for t in ("lift", "can"):
+        phase(
+            ("render", t),
+            lambda t=t: render(t, args.demos, args.size, d / f"{t}_im{args.size}.hdf5", args.seed),
+        )
+    if args.only == "render":
+        return
+    model = {"vision_encoder": args.encoder, **({"vision_width": args.width} if args.width else {})}
     env = {
-        "SDP_MODEL_CONFIG": json.dumps({"vision_encoder": args.encoder}),
+        "SDP_MODEL_CONFIG": json.dumps(model),
         "SDP_TRAIN_CONFIG": json.dumps({"batch_size": args.batch}),
     }
+    ev = lambda t: lambda: evaluated(client, t, args.episodes, args.seed, args.max_steps)  # noqa: E731
     with Service(d / "service", env) as client:
-        report["lift"] = {"train": learn(client, "lift", d / f"lift_im{args.size}.hdf5", args.steps)}
-        report["lift"]["evaluate"] = evaluated(client, "lift", args.episodes, args.seed, args.max_steps)
-        report["can"] = {"train": learn(client, "can", d / f"can_im{args.size}.hdf5", args.steps)}
-        report["can"]["evaluate"] = evaluated(client, "can", args.episodes, args.seed, args.max_steps)
-        report["lift_after_can"] = evaluated(client, "lift", args.episodes, args.seed, args.max_steps)
-    same = report["lift_after_can"]["episode_success"] == report["lift"]["evaluate"]["episode_success"]
-    report["lift_episodes_identical_after_can"] = same
-    (d / "vision_lift.json").write_text(json.dumps(report, indent=2))
-    for t in ("lift", "can"):
-        ev, tr = report[t]["evaluate"], report[t]["train"]
-        print(
-            f"{t}: success {ev['success_rate']:.2f} [{ev['ci95'][0]:.2f}, {ev['ci95'][1]:.2f}] over {ev['n_episodes']} "
-            f"episodes; train {tr.get('train_wall_s')} s at {tr.get('samples_per_s')} samples/s; evaluate "
-            f"{ev['wall_s']:.0f} s ({100 * (ev['render_share'] or 0):.0f}% rendering)"
-        )
-    print(
-        f"lift after can: {report['lift_after_can']['success_rate']:.2f}, episode by episode the same: {same}"
+        phase(("lift", "train"), lambda: learn(client, "lift", d / f"lift_im{args.size}.hdf5", args.steps))
+        phase(("lift", "evaluate"), ev("lift"))
+        phase(("can", "train"), lambda: learn(client, "can", d / f"can_im{args.size}.hdf5", args.steps))
+        phase(("can", "evaluate"), ev("can"))
+        phase(("lift_after_can", "evaluate"), ev("lift"))
+    same = (
+        report["lift_after_can"]["evaluate"]["episode_success"]
+        == report["lift"]["evaluate"]["episode_success"]
     )
+    report["lift_episodes_identical_after_can"] = same
+    out.write_text(json.dumps(report, indent=2))
+    (ROOT / "benchmarks" / "results" / "vision_lift.json").write_text(json.dumps(report, indent=2))
+    for t in ("lift", "can"):
+        e, tr = report[t]["evaluate"], report[t]["train"]
+        print(
+            f"{t}: success {e['success_rate']:.2f} [{e['ci95'][0]:.2f}, {e['ci95'][1]:.2f}] over {e['n_episodes']} "
+            f"episodes; train {tr.get('train_wall_s')} s at {tr.get('samples_per_s')} samples/s; evaluate "
+            f"{e['wall_s']:.0f} s ({100 * (e['render_share'] or 0):.0f}% rendering)"
+        )
+    after = report["lift_after_can"]["evaluate"]
+    print(f"lift after can: {after['success_rate']:.2f}, episode by episode the same: {same}")
 
 
 if __name__ == "__main__":

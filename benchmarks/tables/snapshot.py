@@ -54,3 +54,34 @@ def load(folder: Path) -> SparseDiffusionPolicy:
     tasks = [A.TaskArtifacts(s, **by_task[s.name]) for s in specs]  # type: ignore[arg-type]
     trunk = next(a for a in arts if a.kind == "trunk")
     return A.build_policy(cfg, trunk, [a for a in arts if a.kind == "expert"], tasks)
+
+
+def from_bundles(paths: list[Path]) -> SparseDiffusionPolicy:
+    """One policy holding every task of the given bundles (`sdp export`), e.g. a registry's library.
+
+    The bundles must come from one registry: the same model config and trunk; each brings the
+    experts its task can select, and the union is the library's."""
+    from sdp.bundle import read_bundle
+
+    contents = [read_bundle(p) for p in paths]
+    first = contents[0]
+    if any(c.trunk.sha256 != first.trunk.sha256 for c in contents):
+        raise ValueError("the bundles hold different trunks: they are not from one registry")
+    experts = {e.sha256: e for c in contents for e in c.experts}
+    return A.build_policy(first.model_config, first.trunk, list(experts.values()), [c.task for c in contents])
+
+
+if __name__ == "__main__":
+    import argparse
+
+    ap = argparse.ArgumentParser(
+        description="Save the policy of several task bundles as one snapshot folder."
+    )
+    ap.add_argument(
+        "bundles", nargs="+", type=Path, help="bundles from `sdp export TASK --out FILE`, in task order"
+    )
+    ap.add_argument("--out", type=Path, required=True, help="snapshot folder to write")
+    a = ap.parse_args()
+    pol = from_bundles(a.bundles)
+    save(pol, a.out)
+    print(f"wrote {a.out}: tasks {list(pol.tasks)}")
