@@ -36,8 +36,12 @@ lint: $(STAMP)  ## ruff lint + format check
 typecheck: $(STAMP)  ## mypy on service/ and workers/
 	$(BIN)/mypy service workers
 
+# Two pytest processes, a test file each at a time: most of the suite's time is spent waiting for
+# servers, workers and robosuite to start, which overlaps well even on 2 cores. Every test already
+# has its own PostgreSQL schema, Redis queue, ports and temp dirs. PYTEST_WORKERS=0 runs serially.
+PYTEST_WORKERS ?= 2
 pytest: $(STAMP)
-	$(BIN)/pytest $(PYTEST_ARGS)
+	$(BIN)/pytest $(if $(filter 0,$(PYTEST_WORKERS)),,-n $(PYTEST_WORKERS) --dist loadfile) $(PYTEST_ARGS)
 
 test: $(STAMP) system-deps lint typecheck pytest  ## set up .venv and run lint, mypy and the whole test suite
 

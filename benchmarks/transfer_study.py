@@ -165,6 +165,35 @@ def _units() -> list[Unit]:
             stage_opts={**t7, "ffn_adapter": 32},
         )
     )
+    # The library of `make demo`'s registry (lift 2000 -> can 2000 steps, 100 default demos each),
+    # adopted from its exported bundles (`--adopt demo-lib=lift.sdp.zip,can.sdp.zip`) instead of
+    # trained here; then the default transfer (t7) and t7 + FFN adapters from it, same steps.
+    u.append(
+        Unit(
+            "demo-lib",
+            "can",
+            "continual",
+            "lift",
+            2000,
+            "make demo's lift -> can registry",
+            eval_old=("lift",),
+        )
+    )
+    for task in ("stack", "bread"):
+        u.append(
+            Unit(f"{task}/dlib-t7", task, "transfer", "demo-lib", steps, "t7 from demo-lib", stage_opts=t7)
+        )
+        u.append(
+            Unit(
+                f"{task}/dlib-t8-ffn",
+                task,
+                "transfer",
+                "demo-lib",
+                steps,
+                "t7 + FFN adapters (r=32) from demo-lib",
+                stage_opts={**t7, "ffn_adapter": 32},
+            )
+        )
     for task in ("stack", "milk"):  # stack: not in the library; milk: can's sibling (same keys, own bin)
         u.append(Unit(f"{task}/scratch", task, "base", None, steps, "from scratch, same steps (the bar)"))
         arms = {
@@ -237,6 +266,22 @@ class Study:
         return {
             k: r[k] for k in ("success_rate", "ci95", "n_episodes", "successes", "mean_steps", "wall_time")
         }
+
+    def adopt(self, unit: Unit, bundles: list[Path]) -> None:
+        """Record `unit` from a registry's exported bundles instead of training it (its policy is
+        one snapshot of those tasks), evaluated like a trained unit."""
+        folder = self.folder(unit.name)
+        snapshot.save(snapshot.from_bundles(bundles), folder)
+        final = self.evaluate(folder, unit.task, unit.episodes)
+        rec = {"unit": dict(unit.__dict__), "adopted_from": [str(b) for b in bundles], "final": final}
+        rec["curve"] = [{"step": unit.steps, **final}]
+        rec["old"] = {t: self.evaluate(folder, t, unit.episodes) for t in unit.eval_old}
+        rec["also"] = {}
+        rec["mi"] = {k: task_expert_mi(snapshot.load(folder), k) for k in ("frequency", "usage")}
+        self.state[unit.name] = rec
+        self.mine.add(unit.name)
+        print(f"{unit.name}: adopted, {final['success_rate']:.2f} {final['ci95']} n={final['n_episodes']}")
+        self.save()
 
     def run(self, unit: Unit, as_parent: bool = False) -> None:
         if unit.name in self.state and "final" in self.state[unit.name]:
@@ -366,6 +411,13 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2, help="evaluation processes")
     ap.add_argument("--threads", type=int, default=2, help="torch threads for training")
     ap.add_argument("--list", action="store_true", help="list the units")
+    ap.add_argument(
+        "--adopt",
+        action="append",
+        default=[],
+        metavar="UNIT=BUNDLE,BUNDLE",
+        help="record UNIT from `sdp export` bundles of a registry (in task order) instead of training it",
+    )
     ap.add_argument("--table", action="store_true", help="print the table of recorded units")
     a = ap.parse_args()
     if a.list:
@@ -375,6 +427,9 @@ def main() -> None:
     a.work.mkdir(parents=True, exist_ok=True)
     study = Study(a.work, a.workers)
     torch.set_num_threads(a.threads)
+    for spec in a.adopt:
+        name, _, files = spec.partition("=")
+        study.adopt(UNITS[name], [Path(f) for f in files.split(",")])
     for name in a.units:
         study.run(UNITS[name])
     if a.table or not a.units:
