@@ -42,11 +42,11 @@ from service.cli.remote import check_finished, console, follow_job
 # (task, learn mode): lift on an empty registry is a base stage
 STAGES = [("lift", "auto"), ("can", "continual"), ("bread", "transfer")]
 STAGE_KIND = {"auto": "base", "continual": "continual", "transfer": "transfer"}
-# Measured (2-core Xeon, shared, 2026-12-15, clean clone): lift 1000 / can 2000 / bread 2000 gave
-# lift 100%, can 40% and bread 35% of 20 episodes in 94 min of a host that other work shared
-# (270-520 samples/s). The 1000-step lift starves the trunk that every later stage keeps frozen:
-# the transfer study's can stage after a 2000-step lift reached 0.88 [0.76, 0.94] (n=50) at the same
-# 2000 steps. So lift trains 2000 steps (unmeasured end to end as yet). `--steps N` sets every stage.
+# Measured on a clean clone (2-core Xeon, 2026-12-15, session 6): lift 2000 / can 2000 / bread 2000
+# gave lift 100%, can 95% and bread (transfer) 80% of 20 episodes, in 66 min of a host that a vision
+# training run, a test suite and the transfer study shared (training at 426-756 samples/s). With lift
+# at 1000 steps (session 5) can reached only 40% and bread 35%: the lift trunk is frozen for every
+# later stage, so it must be trained well. `--steps N` sets every stage.
 # Every stage records its success curve at 3 points (step 0, half-way, the end; `curve_episodes` each).
 FULL = {
     "demos": 100,
