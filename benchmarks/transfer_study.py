@@ -194,6 +194,42 @@ def _units() -> list[Unit]:
                 stage_opts={**t7, "ffn_adapter": 32},
             )
         )
+    u.append(
+        Unit(
+            "bread/dlib-t8-2k",
+            "bread",
+            "transfer",
+            "demo-lib",
+            2 * steps,
+            "t8 (r=32) from demo-lib, twice the steps",
+            stage_opts={**t7, "ffn_adapter": 32},
+        )
+    )
+    # stack's adapter arm, varied: wider adapters (r=48: 74k trainable, 1.9%), and lr 3e-3
+    ffn48 = {**t7, "ffn_adapter": 48}
+    u.append(
+        Unit(
+            "stack/dlib-t9-ffn48",
+            "stack",
+            "transfer",
+            "demo-lib",
+            steps,
+            "t7 + FFN adapters (r=48)",
+            stage_opts=ffn48,
+        )
+    )
+    u.append(
+        Unit(
+            "stack/dlib-t8-lr3",
+            "stack",
+            "transfer",
+            "demo-lib",
+            steps,
+            "t8 (r=32) with lr 3e-3",
+            train={"lr": 3e-3},
+            stage_opts={**t7, "ffn_adapter": 32},
+        )
+    )
     for task in ("stack", "milk"):  # stack: not in the library; milk: can's sibling (same keys, own bin)
         u.append(Unit(f"{task}/scratch", task, "base", None, steps, "from scratch, same steps (the bar)"))
         arms = {

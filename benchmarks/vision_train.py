@@ -33,7 +33,7 @@ from sdp.config import ModelConfig, TaskSpec  # noqa: E402
 from sdp.data.dataset import WindowDataset  # noqa: E402
 from sdp.data.synthetic import synthetic_image_demos  # noqa: E402
 from sdp.normalizer import Normalizer  # noqa: E402
-from sdp.pipeline import TRANSFER_ENCODER_HIDDEN  # noqa: E402
+from sdp.pipeline import TRANSFER_ENCODER_HIDDEN, transfer_ffn_adapter  # noqa: E402
 from sdp.policy import SparseDiffusionPolicy  # noqa: E402
 from sdp.stages import Stage, add_task  # noqa: E402
 
@@ -93,7 +93,10 @@ def trainable_shares(shared: bool) -> list[dict]:
     for name, stage in (("lift", Stage.BASE), ("can", Stage.CONTINUAL), ("stack", Stage.TRANSFER)):
         transfer = stage is Stage.TRANSFER  # as sdp.pipeline.run_stage makes it
         spec = lift_spec(
-            name, norm_adapters=transfer, encoder_hidden=TRANSFER_ENCODER_HIDDEN if transfer else 0
+            name,
+            norm_adapters=transfer,
+            encoder_hidden=TRANSFER_ENCODER_HIDDEN if transfer else 0,
+            ffn_adapter=transfer_ffn_adapter(cfg) if transfer else 0,
         )
         add_task(pol, spec, stage, {name: Normalizer(spec.obs_dim, spec.action_dim)})
         c = pol.param_counts(name)

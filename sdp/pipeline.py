@@ -26,6 +26,19 @@ from sdp.usage import compute_usage
 # transfer at 0.62% of the default model, above the 0.5% aim and inside the 2% ceiling.
 TRANSFER_ENCODER_HIDDEN = 64
 
+# Transfer gives the new task an FFN adapter this wide beside each layer's MoE (sdp/denoiser.py,
+# FFNAdapter). docs/transfer_study.md, session 6, same lift -> can library, 1000 steps, n=50: stack
+# went from 0.10 [0.04, 0.21] to 0.48 [0.35, 0.61] with them (BC loss 0.093 -> 0.066; from scratch
+# 0.061 and 0.68), for 33,408 more parameters: 57,536 of 3.90M (1.47%), inside the 2% ceiling.
+# The width is d / TRANSFER_FFN_ADAPTER_DIVISOR: 32 on the default model (d = 128).
+TRANSFER_FFN_ADAPTER_DIVISOR = 4
+
+
+def transfer_ffn_adapter(cfg: ModelConfig) -> int:
+    """The FFN adapters' width r that a transfer stage gives its task by default."""
+    return max(1, cfg.n_emb // TRANSFER_FFN_ADAPTER_DIVISOR)
+
+
 # A continual stage for a task of another embodiment (its action dim is not the trunk's: it has its
 # own action projections) gets the same residual MLP in its obs encoder: its observations share
 # nothing with what the frozen trunk was trained on. On the 6-joint test task after a lift base
@@ -137,8 +150,8 @@ def run_stage(
     `encoder_hidden` > 0 adds a residual MLP to the new task's observation encoder (default:
     TRANSFER_ENCODER_HIDDEN for transfer, OWN_ACTION_ENCODER_HIDDEN for a continual stage of a task
     whose action dim is not the trunk's, none otherwise). `ffn_adapter` r > 0 gives the new task an
-    always-on MLP d -> r -> d beside each layer's MoE (sdp/denoiser.py, FFNAdapter; default None:
-    none, for every stage, until transfer_study.md's t8 arms say whether transfer should get them).
+    always-on MLP d -> r -> d beside each layer's MoE (sdp/denoiser.py, FFNAdapter; default:
+    `transfer_ffn_adapter(cfg)` for transfer (32 on the default model), none otherwise).
 
     `on_checkpoint(step, policy)` runs with the EMA weights at every validation point, and with
     `checkpoint_every` > 0 also at step 0 and every that many steps (sdp.train.train).
@@ -160,7 +173,8 @@ def run_stage(
             hidden = TRANSFER_ENCODER_HIDDEN if stage is Stage.TRANSFER else 0
             hidden = OWN_ACTION_ENCODER_HIDDEN if other_arm else hidden
         spec.encoder_hidden, spec.norm_adapters = hidden, norm_adapters
-        spec.ffn_adapter = 0 if ffn_adapter is None else ffn_adapter
+        default_ffn = transfer_ffn_adapter(policy.cfg) if stage is Stage.TRANSFER else 0
+        spec.ffn_adapter = default_ffn if ffn_adapter is None else ffn_adapter
         tr, va, norm = prepare(spec, d, policy.cfg, train_cfg.val_fraction, train_cfg.seed)
         specs.append(spec)
         train_sets[name], norms[name] = tr, norm

@@ -19,15 +19,12 @@ later stage can change an older task's actions.
 
 Transfer, as `sdp.pipeline.run_stage` runs it (the service's `mode=transfer`):
 - trains the new task's routers (d x candidates per layer), its observation encoder (a linear
-  map Do -> d plus a residual MLP Do -> 64 -> d, `encoder_hidden`) and its norm adapters (a scale
-  and a shift per channel after each of the trunk's 3 n_layer + 1 LayerNorms), nothing else:
-  24,128 of 3.87M parameters (0.62%) for stack on the default model (docs/transfer_study.md
-  measured each part);
-- with `ffn_adapter` r > 0 (run_stage's argument; off by default for now), also trains an
-  always-on MLP d -> r -> d of the task's own beside each layer's MoE (sdp/denoiser.py,
-  FFNAdapter), meant to add the capacity the frozen experts lack (transfer's BC loss stays above
-  scratch's): 2 d r + r + d per layer, 33,408 at r = 32 on the default model, which makes stack's
-  transfer 57,536 of 3.90M (1.47%);
+  map Do -> d plus a residual MLP Do -> 64 -> d, `encoder_hidden`), its norm adapters (a scale
+  and a shift per channel after each of the trunk's 3 n_layer + 1 LayerNorms) and its FFN
+  adapters (an always-on MLP d -> 32 -> d of its own beside each layer's MoE, `ffn_adapter`:
+  sdp/denoiser.py, FFNAdapter; 2 d r + r + d per layer), nothing else: 57,536 of 3.90M
+  parameters (1.47%) for stack on the default model, 33,408 of them the FFN adapters
+  (docs/transfer_study.md measured each part: the adapters took stack from 0.10 to 0.48);
 - starts them from the most similar task in the library (sdp/transfer.py: the encoder rows of the
   shared observation keys, the router scores, the action range), so a sibling task begins as its
   source's policy;

@@ -40,7 +40,9 @@ def test_three_stages_make_complete_outputs(small_cfg: ModelConfig) -> None:
     tr = run_stage(policy, "transfer", {"c": synthetic_demos(2, 5, 30)}, FAST)
     assert (
         tr.outputs.experts == []
-        and tr.outputs.tasks[0].params["trainable"] < 0.05 * tr.outputs.tasks[0].params["total"]
+        # a tiny model's trunk is small beside the task's own parts: 5.6% here; the default model's
+        # 1.47% (under the 2% ceiling) is tests/sdp/test_stages.py's
+        and tr.outputs.tasks[0].params["trainable"] < 0.08 * tr.outputs.tasks[0].params["total"]
     )
 
     # a policy assembled from the outputs reproduces each task's golden actions exactly

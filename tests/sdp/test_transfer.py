@@ -8,7 +8,7 @@ from sdp.config import ModelConfig, TaskSpec, TrainConfig
 from sdp.data.dataset import WindowDataset
 from sdp.data.synthetic import OBS_DIMS, synthetic_demos
 from sdp.normalizer import Normalizer
-from sdp.pipeline import run_stage
+from sdp.pipeline import run_stage, transfer_ffn_adapter
 from sdp.policy import SparseDiffusionPolicy
 from sdp.stages import Stage, add_task
 from sdp.transfer import pick_source, shared_dims, warm_start_from
@@ -88,7 +88,15 @@ def test_transfer_stage_trains_exactly_the_documented_parts_and_leaves_old_tasks
         "denoiser.obs_encoders.c.norms",
     }
     expected |= {f"denoiser.obs_encoders.c.mlp.{i}.{w}" for i in (0, 2) for w in ("weight", "bias")}
+    expected |= {  # the FFN adapters, one per layer (d / 4 wide)
+        f"denoiser.obs_encoders.c.adapters.{n}.{i}.{w}"
+        for n in range(small_cfg.n_layer)
+        for i in (0, 2)
+        for w in ("weight", "bias")
+    }
     assert trainable == expected  # the table in sdp/stages.py's docstring
+    assert policy.tasks["c"].ffn_adapter == transfer_ffn_adapter(small_cfg)
+    assert policy.tasks["a"].ffn_adapter == policy.tasks["b"].ffn_adapter == 0  # base, continual: none
     for n, p in policy.named_parameters():
         if n in frozen:
             assert torch.equal(p, frozen[n]), n
