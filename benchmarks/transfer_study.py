@@ -257,6 +257,11 @@ def _units() -> list[Unit]:
         }
         for arm, (why, opts, train) in arms.items():
             u.append(Unit(f"{task}/{arm}", task, "transfer", "can", steps, why, train=train, stage_opts=opts))
+    # Transfer units that name no FFN adapters were measured before they existed (run_stage's
+    # default was none): pinned to none, so that they reproduce now that transfer's default has them.
+    for unit in u:
+        if unit.stage == "transfer":
+            unit.stage_opts.setdefault("ffn_adapter", 0)
     return u
 
 
