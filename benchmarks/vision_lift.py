@@ -100,7 +100,13 @@ def main() -> None:
     )
     ap.add_argument("--batch", type=int, default=256)
     ap.add_argument("--max-steps", type=int, default=None, help="episode step cap (default: the task's)")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=0, help="the demos' seed")
+    ap.add_argument(
+        "--eval-seed",
+        type=int,
+        default=100_000,
+        help="evaluations' seed: episode_seed(eval_seed, i) places episode i, disjoint from the demos' placements",
+    )
     ap.add_argument("--only", choices=["render"], help="stop after this phase")
     ap.add_argument("--data-dir", type=Path, default=ROOT / "paper-work" / "vision_lift")
     args = ap.parse_args()
@@ -132,7 +138,7 @@ def main() -> None:
         "SDP_MODEL_CONFIG": json.dumps(model),
         "SDP_TRAIN_CONFIG": json.dumps({"batch_size": args.batch}),
     }
-    ev = lambda t: lambda: evaluated(client, t, args.episodes, args.seed, args.max_steps)  # noqa: E731
+    ev = lambda t: lambda: evaluated(client, t, args.episodes, args.eval_seed, args.max_steps)  # noqa: E731
     with Service(d / "service", env) as client:
         phase(("lift", "train"), lambda: learn(client, "lift", d / f"lift_im{args.size}.hdf5", args.steps))
         phase(("lift", "evaluate"), ev("lift"))

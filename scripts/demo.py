@@ -55,6 +55,10 @@ FULL = {
     "max_steps": None,
     "curve_episodes": 10,
 }
+# Evaluations and curves place episode i at episode_seed(EVAL_SEED, i): placements the demos (seed 0,
+# `sdp demos generate`'s default) never had. Before session 6 they used seed 0, i.e. the first demos'
+# own placements.
+EVAL_SEED = 100_000
 QUICK = {"demos": 6, "steps": 20, "episodes": 2, "max_steps": 40, "curve_episodes": 1}
 QUICK_ENV = {
     "SDP_MODEL_CONFIG": json.dumps(
@@ -232,6 +236,7 @@ def learn(
             eval_every=max(1, steps // 2),
             eval_episodes=cfg["curve_episodes"],
             eval_max_steps=cfg["max_steps"],
+            eval_seed=EVAL_SEED,
         )
         st["job"] = job["job_id"]
         state.save()
@@ -262,7 +267,7 @@ def evaluate(
     if "success_rate" in evals.get(task, {}):
         return
     if evals.get(task, {}).get("job") is None:
-        job = client.evaluate(task, episodes=episodes, max_steps=max_steps, seed=0)
+        job = client.evaluate(task, episodes=episodes, max_steps=max_steps, seed=EVAL_SEED)
         evals[task] = {"job": job["job_id"]}
         state.save()
     final = follow_job(client, evals[task]["job"], f"{task} eval")

@@ -1,0 +1,71 @@
+"""docs/results.md's camera section, from benchmarks/vision_lift.py's JSON (issue 15's result run)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from benchmarks.tables.render import cell
+
+COMMAND = "python benchmarks/vision_lift.py --width 16 --batch 128 --steps 3000"
+
+
+def _minutes(s: float | None) -> str:
+    return "—" if s is None else f"{s / 60:.1f} min"
+
+
+def vision_section(path: Path) -> list[str]:
+    """Markdown lines for the run recorded at `path` (what it holds so far), or none without one."""
+    if not path.exists():
+        return []
+    r: dict[str, Any] = json.loads(path.read_text())
+    args = r.get("args", {})
+    out = [
+        "## Camera observations: lift, then can, from images (issue 15)",
+        "",
+        "Through the service (`sdp serve`, learn and evaluate jobs). The tasks observe `agentview_image` and",
+        "`robot0_eye_in_hand_image` (84×84, random 76×76 crops in training, the centre crop acting) and",
+        "the proprioception `robot0_eef_pos`, `robot0_eef_quat`, `robot0_gripper_qpos`: no object state.",
+        f"Each camera goes through the task's own small CNN (GroupNorm, spatial softmax; first conv {args.get('width')}",
+        f"channels), batch {args.get('batch')}, {args.get('steps')} steps per stage, {args.get('demos')} scripted demos",
+        "per task, rendered live with both cameras. Evaluation seeds as in the tables above.",
+        f"Command: `{COMMAND}` (resumable by phase; data in `paper-work/vision_lift`).",
+        "",
+        "| Phase | Wall | Detail |",
+        "|---|---|---|",
+    ]
+    for task in ("lift", "can"):
+        rend = (r.get("render") or {}).get(task)
+        if rend and "wall_s" in rend:
+            out.append(
+                f"| render {task} demos | {_minutes(rend['wall_s'])} | {rend['demos']} demos, {rend['samples']:,} frames × 2 cameras |"
+            )
+        tr = (r.get(task) or {}).get("train")
+        if tr:
+            p = tr.get("params") or {}
+            share = p["trainable"] / p["total"] if p.get("total") else None
+            detail = (
+                f"{tr.get('steps')} steps at {tr.get('samples_per_s')} samples/s, {tr.get('stage')} stage"
+            )
+            if share is not None:
+                detail += f", {p['trainable']:,} of {p['total']:,} trainable ({share:.1%})"
+            out.append(f"| train {task} | {_minutes(tr.get('train_wall_s'))} | {detail} |")
+        ev = (r.get(task) or {}).get("evaluate")
+        if ev:
+            share = ev.get("render_share")
+            out.append(
+                f"| evaluate {task} | {_minutes(ev.get('wall_s'))} | {ev['n_episodes']} episodes, mean "
+                f"{ev.get('mean_steps')} env steps, {100 * (share or 0):.0f}% of rollout time rendering |"
+            )
+    after = (r.get("lift_after_can") or {}).get("evaluate")
+    out += ["", "| Task | Success |", "|---|---|"]
+    for task in ("lift", "can"):
+        ev = (r.get(task) or {}).get("evaluate")
+        out.append(f"| {task}, after its own stage | {cell(ev)} |")
+    if after:
+        same = r.get("lift_episodes_identical_after_can")
+        out.append(
+            f"| lift, after can's stage | {cell(after)} ({'identical' if same else 'NOT identical'} episode by episode) |"
+        )
+    return [*out, ""]
