@@ -107,7 +107,11 @@ def main() -> None:
         default=100_000,
         help="evaluations' seed: episode_seed(eval_seed, i) places episode i, disjoint from the demos' placements",
     )
-    ap.add_argument("--only", choices=["render"], help="stop after this phase")
+    ap.add_argument(
+        "--only",
+        choices=["render", "lift"],
+        help="stop after this phase (render, or lift's train and evaluate)",
+    )
     ap.add_argument("--data-dir", type=Path, default=ROOT / "paper-work" / "vision_lift")
     args = ap.parse_args()
     d = args.data_dir
@@ -142,6 +146,8 @@ def main() -> None:
     with Service(d / "service", env) as client:
         phase(("lift", "train"), lambda: learn(client, "lift", d / f"lift_im{args.size}.hdf5", args.steps))
         phase(("lift", "evaluate"), ev("lift"))
+        if args.only == "lift":
+            return
         phase(("can", "train"), lambda: learn(client, "can", d / f"can_im{args.size}.hdf5", args.steps))
         phase(("can", "evaluate"), ev("can"))
         phase(("lift_after_can", "evaluate"), ev("lift"))

@@ -29,7 +29,7 @@ def vision_section(path: Path) -> list[str]:
         "the proprioception `robot0_eef_pos`, `robot0_eef_quat`, `robot0_gripper_qpos`: no object state.",
         f"Each camera goes through the task's own small CNN (GroupNorm, spatial softmax; first conv {args.get('width')}",
         f"channels), batch {args.get('batch')}, {args.get('steps')} steps per stage, {args.get('demos')} scripted demos",
-        "per task, rendered live with both cameras. Evaluation seeds as in the tables above.",
+        f"per task, rendered live with both cameras. Evaluations place episode i at episode_seed({args.get('eval_seed', 0)}, i).",
         f"Command: `{COMMAND}` (resumable by phase; data in `paper-work/vision_lift`).",
         "",
         "| Phase | Wall | Detail |",
@@ -60,6 +60,9 @@ def vision_section(path: Path) -> list[str]:
             )
     after = (r.get("lift_after_can") or {}).get("evaluate")
     out += ["", "| Task | Success |", "|---|---|"]
+    early = (r.get("lift") or {}).get("evaluate_on_demo_placements")
+    if early:
+        out.append(f"| lift, on the demos' own placements (seed 0) | {cell(early)} |")
     for task in ("lift", "can"):
         ev = (r.get(task) or {}).get("evaluate")
         out.append(f"| {task}, after its own stage | {cell(ev)} |")
@@ -68,4 +71,6 @@ def vision_section(path: Path) -> list[str]:
         out.append(
             f"| lift, after can's stage | {cell(after)} ({'identical' if same else 'NOT identical'} episode by episode) |"
         )
+    notes = [f"- {n}" for n in r.get("notes", [])]
+    out += ["", *notes] if notes else []
     return [*out, ""]
