@@ -43,7 +43,8 @@ from service.cli.remote import check_finished, console, follow_job
 STAGES = [("lift", "auto"), ("can", "continual"), ("bread", "transfer")]
 STAGE_KIND = {"auto": "base", "continual": "continual", "transfer": "transfer"}
 # Measured on a clean clone (2-core Xeon, 2026-12-15, session 6): lift 2000 / can 2000 / bread 2000
-# gave lift 100%, can 95% and bread (transfer) 80% of 20 episodes, in 66 min of a host that a vision
+# printed lift 100%, can 95% and bread (transfer) 80% of 20 episodes (then on seed 0, the demos' own
+# placements; on seed 100000, n=50: lift 1.00, can 0.94, bread 0.78), in 66 min of a host that a vision
 # training run, a test suite and the transfer study shared (training at 426-756 samples/s). With lift
 # at 1000 steps (session 5) can reached only 40% and bread 35%: the lift trunk is frozen for every
 # later stage, so it must be trained well. `--steps N` sets every stage.
