@@ -417,6 +417,11 @@ def table(state: dict[str, Any]) -> str:
     for name, rec in state.items():
         if "final" not in rec:
             continue
+        if "train" not in rec:  # adopted from a registry's bundles (--adopt): nothing trained here
+            why = f"{rec['unit']['why']} (adopted)"
+            rows.append(f"| {name} | {why} | - | - | - | - | - | {_cell(rec['final'])} |")
+            old += [f"- {t} after {name}: {_cell(r)}" for t, r in rec.get("old", {}).items()]
+            continue
         p, tr = rec["train"]["params"], rec["train"]
         vals = [(s, sum(v.values()) / len(v)) for s, v in tr["val_history"] if v]
         best = min(vals, key=lambda x: x[1]) if vals else None
