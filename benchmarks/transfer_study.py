@@ -205,6 +205,9 @@ def _units() -> list[Unit]:
             stage_opts={**t7, "ffn_adapter": 32},
         )
     )
+    u.append(
+        Unit("stack/scratch-lr3", "stack", "base", None, steps, "from scratch, lr 3e-3", train={"lr": 3e-3})
+    )
     # stack's adapter arm, varied: wider adapters (r=48: 74k trainable, 1.9%), and lr 3e-3
     ffn48 = {**t7, "ffn_adapter": 48}
     u.append(
@@ -259,9 +262,11 @@ def _units() -> list[Unit]:
             u.append(Unit(f"{task}/{arm}", task, "transfer", "can", steps, why, train=train, stage_opts=opts))
     # Transfer units that name no FFN adapters were measured before they existed (run_stage's
     # default was none): pinned to none, so that they reproduce now that transfer's default has them.
+    # Likewise they trained at `lr` (transfer_lr did not exist): pinned to it.
     for unit in u:
         if unit.stage == "transfer":
             unit.stage_opts.setdefault("ffn_adapter", 0)
+            unit.train.setdefault("transfer_lr", unit.train.get("lr", 1e-3))
     return u
 
 

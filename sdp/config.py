@@ -181,6 +181,9 @@ class TrainConfig:
     epochs: int | None = None  # if set, train this many passes over the training windows
     batch_size: int = 256  # windows per step (per task per step in multitask)
     lr: float = 1e-3  # peak learning rate; 1e-4 (the paper's) converges too slowly for CPU budgets
+    # peak learning rate of transfer stages, which train ~1.5% of the parameters (None: `lr`). On stack
+    # from a lift -> can library, 1000 steps: 0.48 at 1e-3, 0.78 at 3e-3 (docs/transfer_study.md)
+    transfer_lr: float | None = 3e-3
     weight_decay: float = 1e-3  # AdamW weight decay on matrices (not on norms, biases, embeddings)
     betas: tuple[float, float] = (0.9, 0.95)  # AdamW betas
     warmup_steps: int = 100  # linear warmup before the cosine decay
@@ -204,6 +207,8 @@ class TrainConfig:
             raise ValueError(f"batch_size must be positive, got {self.batch_size}")
         if self.lr <= 0:
             raise ValueError(f"lr must be positive, got {self.lr}")
+        if self.transfer_lr is not None and self.transfer_lr <= 0:
+            raise ValueError(f"transfer_lr must be positive or null, got {self.transfer_lr}")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
         if not 0.0 <= self.val_fraction < 1.0:

@@ -8,7 +8,7 @@ Workers call this between loading from and registering into the registry; notebo
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from sdp.artifacts import StageOutputs, export_stage
 from sdp.config import ModelConfig, TaskSpec, TrainConfig
@@ -143,7 +143,7 @@ def run_stage(
 ) -> StageResult:
     """Add the task(s) in `demos` to `policy` for `stage`, train, compute usage, and package it all.
 
-    Transfer stages train without the MI term unless `with_mi=True` (it pushes a new router away
+    Transfer stages train at `train_cfg.transfer_lr` (unless None), without the MI term unless `with_mi=True` (it pushes a new router away
     from the experts older tasks use, the opposite of reuse), with `warm_start` they start from
     the most similar existing task (see sdp/transfer.py), and (`norm_adapters`, default: on for
     transfer only) the task gets its own LayerNorm scales and shifts (see sdp/denoiser.py).
@@ -196,6 +196,8 @@ def run_stage(
             warm_start_from(policy, name, source)
     if with_mi is None:
         with_mi = stage is not Stage.TRANSFER
+    if stage is Stage.TRANSFER and train_cfg.transfer_lr is not None:
+        train_cfg = replace(train_cfg, lr=train_cfg.transfer_lr)
     result = train(
         policy,
         train_sets,

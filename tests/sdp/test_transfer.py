@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from sdp.config import ModelConfig, TaskSpec, TrainConfig
@@ -246,3 +247,21 @@ def test_warm_start_copies_ffn_adapters_of_the_same_width_only(small_cfg: ModelC
     assert all(torch.equal(v, src.state_dict()[k]) for k, v in same.items())
     other = policy.denoiser.obs_encoders["other"].adapters
     assert all(not a[2].weight.any() and not a[2].bias.any() for a in other)  # still zero output
+
+
+def test_transfer_trains_at_transfer_lr_and_other_stages_at_lr(small_cfg: ModelConfig) -> None:
+    cfg = TrainConfig(steps=6, batch_size=16, warmup_steps=2, progress_every=1, lr=1e-3, transfer_lr=5e-3)
+    policy = SparseDiffusionPolicy(small_cfg)
+    peaks = {}
+    for stage, name in (("base", "a"), ("continual", "b"), ("transfer", "c")):
+        seen: list = []
+        run_stage(policy, stage, {name: synthetic_demos(ord(name), 5, 30)}, cfg, progress=seen.append)
+        peaks[stage] = max(p.lr for p in seen)
+    assert peaks["base"] <= 1e-3 + 1e-12 and peaks["continual"] <= 1e-3 + 1e-12
+    assert 1e-3 < peaks["transfer"] <= 5e-3 + 1e-12
+    seen = []
+    plain = TrainConfig(steps=6, batch_size=16, warmup_steps=2, progress_every=1, lr=1e-3, transfer_lr=None)
+    run_stage(policy, "transfer", {"d": synthetic_demos(7, 5, 30)}, plain, progress=seen.append)
+    assert max(p.lr for p in seen) <= 1e-3 + 1e-12  # None: transfer trains at lr
+    with pytest.raises(ValueError, match="transfer_lr"):
+        TrainConfig(transfer_lr=0.0)
