@@ -182,7 +182,7 @@ class TrainConfig:
     batch_size: int = 256  # windows per step (per task per step in multitask)
     lr: float = 1e-3  # peak learning rate; 1e-4 (the paper's) converges too slowly for CPU budgets
     # peak learning rate of transfer stages, which train ~1.5% of the parameters (None: `lr`). On stack
-    # from a lift -> can library, 1000 steps: 0.48 at 1e-3, 0.78 at 3e-3 (docs/transfer_study.md)
+    # from a lift -> can library, 1000 steps: 0.48 at 1e-3, 0.78 at 3e-3; scratch 0.68 and 0.90 (transfer_study.md)
     transfer_lr: float | None = 3e-3
     weight_decay: float = 1e-3  # AdamW weight decay on matrices (not on norms, biases, embeddings)
     betas: tuple[float, float] = (0.9, 0.95)  # AdamW betas
