@@ -64,9 +64,12 @@ def test_chain_with_curves(mode: str, tmp_path: Path) -> None:
                 curve = job["final"]["result"]["curve"]
                 assert [p["step"] for p in curve] == [0, 10, 20]
                 assert all(p["episodes"] == 1 and p["total_steps"] == STEPS for p in curve)
-                # the job's progress showed the curve being measured while it ran
+                # the job's progress showed the curve being measured while it ran (its training
+                # phases are too short here, 10 tiny steps between points, for a poll to catch them
+                # for sure: the result's steps say that it trained)
                 phases = [s["progress"].get("phase") for s in job["states"]]
-                assert "evaluating" in phases and "training" in phases
+                assert "evaluating" in phases
+                assert job["final"]["result"]["steps"] == STEPS
                 curves[task] = curve
                 row = {}
                 for t, _, _ in CHAIN[: i + 1]:
