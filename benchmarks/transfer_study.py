@@ -142,6 +142,7 @@ def _units() -> list[Unit]:
     # FFN adapters (sdp/denoiser.py, FFNAdapter): bread from the same library as stack's arms, with
     # and without them, and stack's adapter arm at twice the steps
     t7 = {"norm_adapters": True, "encoder_hidden": 64}
+    t8 = {**t7, "ffn_adapter": 32}
     u.append(Unit("bread/can-t7", "bread", "transfer", "can", steps, "t7 from can", stage_opts=t7))
     u.append(
         Unit(
@@ -151,7 +152,7 @@ def _units() -> list[Unit]:
             "can",
             steps,
             "t7 + FFN adapters (r=32) from can",
-            stage_opts={**t7, "ffn_adapter": 32},
+            stage_opts=t8,
         )
     )
     u.append(
@@ -162,7 +163,7 @@ def _units() -> list[Unit]:
             "can",
             2 * steps,
             "t7 + FFN adapters (r=32), twice the steps",
-            stage_opts={**t7, "ffn_adapter": 32},
+            stage_opts=t8,
         )
     )
     # The library of `make demo`'s registry (lift 2000 -> can 2000 steps, 100 default demos each),
@@ -191,7 +192,7 @@ def _units() -> list[Unit]:
                 "demo-lib",
                 steps,
                 "t7 + FFN adapters (r=32) from demo-lib",
-                stage_opts={**t7, "ffn_adapter": 32},
+                stage_opts=t8,
             )
         )
     u.append(
@@ -202,7 +203,7 @@ def _units() -> list[Unit]:
             "demo-lib",
             2 * steps,
             "t8 (r=32) from demo-lib, twice the steps",
-            stage_opts={**t7, "ffn_adapter": 32},
+            stage_opts=t8,
         )
     )
     u.append(
@@ -230,7 +231,7 @@ def _units() -> list[Unit]:
             steps,
             "t8 (r=32) with lr 3e-3",
             train={"lr": 3e-3},
-            stage_opts={**t7, "ffn_adapter": 32},
+            stage_opts=t8,
         )
     )
     for task in ("stack", "milk"):  # stack: not in the library; milk: can's sibling (same keys, own bin)
@@ -317,13 +318,14 @@ class Study:
         """Record `unit` from a registry's exported bundles instead of training it (its policy is
         one snapshot of those tasks), evaluated like a trained unit."""
         folder = self.folder(unit.name)
-        snapshot.save(snapshot.from_bundles(bundles), folder)
+        policy = snapshot.from_bundles(bundles)
+        snapshot.save(policy, folder)
         final = self.evaluate(folder, unit.task, unit.episodes)
         rec = {"unit": dict(unit.__dict__), "adopted_from": [str(b) for b in bundles], "final": final}
         rec["curve"] = [{"step": unit.steps, **final}]
         rec["old"] = {t: self.evaluate(folder, t, unit.episodes) for t in unit.eval_old}
         rec["also"] = {}
-        rec["mi"] = {k: task_expert_mi(snapshot.load(folder), k) for k in ("frequency", "usage")}
+        rec["mi"] = {k: task_expert_mi(policy, k) for k in ("frequency", "usage")}
         self.state[unit.name] = rec
         self.mine.add(unit.name)
         print(f"{unit.name}: adopted, {final['success_rate']:.2f} {final['ci95']} n={final['n_episodes']}")

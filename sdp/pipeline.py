@@ -143,8 +143,9 @@ def run_stage(
 ) -> StageResult:
     """Add the task(s) in `demos` to `policy` for `stage`, train, compute usage, and package it all.
 
-    Transfer stages train at `train_cfg.transfer_lr` (unless None), without the MI term unless `with_mi=True` (it pushes a new router away
-    from the experts older tasks use, the opposite of reuse), with `warm_start` they start from
+    Transfer stages train at `train_cfg.transfer_lr` (unless None), without the MI term unless
+    `with_mi=True` (it pushes a new router away from the experts older tasks use, the opposite of
+    reuse), with `warm_start` they start from
     the most similar existing task (see sdp/transfer.py), and (`norm_adapters`, default: on for
     transfer only) the task gets its own LayerNorm scales and shifts (see sdp/denoiser.py).
     `encoder_hidden` > 0 adds a residual MLP to the new task's observation encoder (default:

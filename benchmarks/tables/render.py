@@ -2,16 +2,12 @@
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
 from benchmarks.tables.state import State
 from sdp.continual_metrics import TaskSeries, continual_metrics
 
 CHAIN = ["lift", "can", "square"]
-VISION_JSON = (
-    Path(__file__).resolve().parents[1] / "results" / "vision_lift.json"
-)  # benchmarks/vision_lift.py
 
 
 def cell(r: dict[str, Any] | None) -> str:
@@ -218,7 +214,7 @@ def render(st: State, meta: dict[str, Any]) -> str:
     ]
     from benchmarks.tables.vision import vision_section  # it uses cell() from here
 
-    out += vision_section(VISION_JSON)
+    out += vision_section()
     notes = meta.get("notes") or []
     if notes:
         out += ["## Notes", "", *[f"- {n}" for n in notes], ""]

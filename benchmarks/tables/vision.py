@@ -9,13 +9,14 @@ from typing import Any
 from benchmarks.tables.render import cell
 
 COMMAND = "python benchmarks/vision_lift.py --width 16 --batch 128 --steps 3000"
+RESULTS = Path(__file__).resolve().parents[1] / "results" / "vision_lift.json"  # what that command writes
 
 
 def _minutes(s: float | None) -> str:
     return "—" if s is None else f"{s / 60:.1f} min"
 
 
-def vision_section(path: Path) -> list[str]:
+def vision_section(path: Path = RESULTS) -> list[str]:
     """Markdown lines for the run recorded at `path` (what it holds so far), or none without one."""
     if not path.exists():
         return []
