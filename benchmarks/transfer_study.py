@@ -36,6 +36,7 @@ from typing import Any  # noqa: E402
 import torch  # noqa: E402
 
 from benchmarks.tables import inlib, snapshot  # noqa: E402
+from benchmarks.tables.transfer import table  # noqa: E402
 from sdp.config import ModelConfig, TrainConfig  # noqa: E402
 from sdp.data.robomimic import read_demos, write_demos  # noqa: E402
 from sdp.pipeline import run_stage  # noqa: E402
@@ -261,6 +262,60 @@ def _units() -> list[Unit]:
         }
         for arm, (why, opts, train) in arms.items():
             u.append(Unit(f"{task}/{arm}", task, "transfer", "can", steps, why, train=train, stage_opts=opts))
+    # Deliver 0's lead (session 7): the same chain as lift/default -> can/chain, with every stage at lr
+    # 3e-3 (stack from scratch went 0.68 -> 0.90 at 1000 steps with it)
+    # every 500 steps a 20-episode point: how few steps `make demo` could train at this lr
+    u.append(
+        Unit(
+            "lift/lr3",
+            "lift",
+            "base",
+            None,
+            3000,
+            "base stage, defaults but lr 3e-3",
+            train={"lr": 3e-3},
+            curve_every=500,
+        )
+    )
+    u.append(
+        Unit(
+            "can/chain-lr3",
+            "can",
+            "continual",
+            "lift/lr3",
+            3000,
+            "continual stage after lift/lr3, defaults but lr 3e-3",
+            train={"lr": 3e-3},
+            curve_every=500,
+            eval_old=("lift",),
+        )
+    )
+    # From that library (the lr-3e-3 chain), transfer as `mode=transfer` runs it now (t8, transfer_lr
+    # 3e-3, named here because the pins below would turn them off), against scratch at the same lr
+    now = {"train": {"transfer_lr": 3e-3}, "stage_opts": {**t8}}
+    for task in ("stack", "bread"):
+        u.append(
+            Unit(f"{task}/d0-t8", task, "transfer", "can/chain-lr3", steps, "t8 from can/chain-lr3", **now)
+        )
+    u.append(
+        Unit(
+            "bread/d0-t8-2k", "bread", "transfer", "can/chain-lr3", 2 * steps, "t8 from can/chain-lr3", **now
+        )
+    )
+    u.append(
+        Unit("bread/scratch-lr3", "bread", "base", None, steps, "from scratch, lr 3e-3", train={"lr": 3e-3})
+    )
+    u.append(
+        Unit(
+            "bread/scratch-lr3-2k",
+            "bread",
+            "base",
+            None,
+            2 * steps,
+            "from scratch, lr 3e-3",
+            train={"lr": 3e-3},
+        )
+    )
     # Transfer units that name no FFN adapters were measured before they existed (run_stage's
     # default was none): pinned to none, so that they reproduce now that transfer's default has them.
     # Likewise they trained at `lr` (transfer_lr did not exist): pinned to it.
@@ -408,51 +463,6 @@ def machine() -> dict[str, Any]:
         "torch": torch.__version__,
         "python": platform.python_version(),
     }
-
-
-def _cell(r: dict[str, Any]) -> str:
-    return f"{r['success_rate']:.2f} [{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}] n={r['n_episodes']}"
-
-
-def table(state: dict[str, Any]) -> str:
-    """Markdown: one row per recorded unit, then the success curves and the earlier tasks' checks."""
-    rows = [
-        "| Unit | What varies | Trainable | Share | Train wall | Final loss | Best val loss (step) | Success |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
-    curves, old, mis = [], [], []
-    for name, rec in state.items():
-        if "final" not in rec:
-            continue
-        if "train" not in rec:  # adopted from a registry's bundles (--adopt): nothing trained here
-            why = f"{rec['unit']['why']} (adopted)"
-            rows.append(f"| {name} | {why} | - | - | - | - | - | {_cell(rec['final'])} |")
-            old += [f"- {t} after {name}: {_cell(r)}" for t, r in rec.get("old", {}).items()]
-            continue
-        p, tr = rec["train"]["params"], rec["train"]
-        vals = [(s, sum(v.values()) / len(v)) for s, v in tr["val_history"] if v]
-        best = min(vals, key=lambda x: x[1]) if vals else None
-        rows.append(
-            f"| {name} | {rec['unit']['why']} | {p['trainable']:,} | {100 * p['trainable'] / p['total']:.3f}% | "
-            f"{tr['wall_s'] / 60:.1f} min ({tr['samples_per_s']:.0f}/s) | {tr['final_loss']:.4f} | "
-            f"{f'{best[1]:.4f} ({best[0]})' if best else '-'} | {_cell(rec['final'])} |"
-        )
-        if len(rec["curve"]) > 1:
-            pts = ", ".join(f"{c['step']}: {_cell(c)}" for c in rec["curve"])
-            curves.append(f"- {name}: {pts}")
-        old += [f"- {t} after {name}: {_cell(r)}" for t, r in rec.get("old", {}).items()]
-        old += [f"- {t} in {name} (trained with it): {_cell(r)}" for t, r in rec.get("also", {}).items()]
-        if rec.get("mi"):
-            mi = ", ".join(f"{x:.3f}" for x in rec["mi"]["frequency"])
-            mis.append(f"- {name}: I(T; E) per layer (top-K counts) {mi} nats")
-    out = "\n".join(rows)
-    if curves:
-        out += "\n\nSuccess during training (EMA weights of that step):\n\n" + "\n".join(curves)
-    if old:
-        out += "\n\nEarlier tasks after the stage:\n\n" + "\n".join(old)
-    if mis:
-        out += "\n\nTask-expert mutual information after the stage (all its tasks):\n\n" + "\n".join(mis)
-    return out
 
 
 def main() -> None:

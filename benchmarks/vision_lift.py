@@ -43,14 +43,20 @@ KEYS = [
 
 
 def render(task: str, n: int, size: int, out: Path, seed: int) -> dict[str, Any]:
-    """Scripted demos of `task` with both cameras, written to `out` (reused when it exists)."""
+    """Scripted demos of `task` with both cameras, written to `out` with its timings beside it in
+    `<out>.json` (both reused when they exist: `--render TASK` may have made them in another process)."""
+    meta = out.with_suffix(".json")
     if out.exists():
-        return {"file": str(out), "reused": True}
+        return {**(json.loads(meta.read_text()) if meta.exists() else {}), "file": str(out), "reused": True}
     t0 = time.perf_counter()
     demos, stats = collect_demos(task, n, seed=seed, cameras=Cameras(DEFAULT_CAMERAS, size, size))
-    write_demos(out, demos)
+    tmp = out.with_suffix(".partial.hdf5")
+    write_demos(tmp, demos)
     wall = time.perf_counter() - t0
-    return {"file": str(out), "demos": len(demos.episodes), "samples": demos.n_samples, "wall_s": wall}
+    rec = {"file": str(out), "demos": len(demos.episodes), "samples": demos.n_samples, "wall_s": wall}
+    meta.write_text(json.dumps(rec))
+    tmp.rename(out)  # whole or absent: a run that reads it never sees half a file
+    return rec
 
 
 def learn(client: Any, task: str, dataset: Path, steps: int) -> dict[str, Any]:
@@ -99,6 +105,7 @@ def main() -> None:
         "--width", type=int, default=None, help="channels of the cnn's first conv (default: ModelConfig's)"
     )
     ap.add_argument("--batch", type=int, default=256)
+    ap.add_argument("--lr", type=float, default=None, help="peak learning rate (default: TrainConfig's)")
     ap.add_argument("--max-steps", type=int, default=None, help="episode step cap (default: the task's)")
     ap.add_argument("--seed", type=int, default=0, help="the demos' seed")
     ap.add_argument(
@@ -112,10 +119,20 @@ def main() -> None:
         choices=["render", "lift"],
         help="stop after this phase (render, or lift's train and evaluate)",
     )
+    ap.add_argument(
+        "--render",
+        choices=["lift", "can"],
+        help="only render this task's demos (its file and timings, not the report): run it beside the "
+        "main run to have can's frames ready when lift is done",
+    )
     ap.add_argument("--data-dir", type=Path, default=ROOT / "paper-work" / "vision_lift")
     args = ap.parse_args()
     d = args.data_dir
     d.mkdir(parents=True, exist_ok=True)
+    if args.render:
+        t = args.render
+        print(json.dumps(render(t, args.demos, args.size, d / f"{t}_im{args.size}.hdf5", args.seed)))
+        return
     out = d / "vision_lift.json"
     # Resumable: every finished phase is saved at once, and a rerun skips the phases already in the file
     # (the registry lives in <data-dir>/service, so the tasks learnt so far are still there).
@@ -130,24 +147,27 @@ def main() -> None:
         section[path[1]] = fn()
         out.write_text(json.dumps(report, indent=2))
 
-    for t in ("lift", "can"):
+    def rendered(t: str) -> None:
         phase(
-            ("render", t),
-            lambda t=t: render(t, args.demos, args.size, d / f"{t}_im{args.size}.hdf5", args.seed),
+            ("render", t), lambda: render(t, args.demos, args.size, d / f"{t}_im{args.size}.hdf5", args.seed)
         )
+
     if args.only == "render":
+        rendered("lift"), rendered("can")
         return
     model = {"vision_encoder": args.encoder, **({"vision_width": args.width} if args.width else {})}
     env = {
         "SDP_MODEL_CONFIG": json.dumps(model),
-        "SDP_TRAIN_CONFIG": json.dumps({"batch_size": args.batch}),
+        "SDP_TRAIN_CONFIG": json.dumps({"batch_size": args.batch, **({"lr": args.lr} if args.lr else {})}),
     }
     ev = lambda t: lambda: evaluated(client, t, args.episodes, args.eval_seed, args.max_steps)  # noqa: E731
     with Service(d / "service", env) as client:
+        rendered("lift")
         phase(("lift", "train"), lambda: learn(client, "lift", d / f"lift_im{args.size}.hdf5", args.steps))
         phase(("lift", "evaluate"), ev("lift"))
         if args.only == "lift":
             return
+        rendered("can")
         phase(("can", "train"), lambda: learn(client, "can", d / f"can_im{args.size}.hdf5", args.steps))
         phase(("can", "evaluate"), ev("can"))
         phase(("lift_after_can", "evaluate"), ev("lift"))

@@ -212,8 +212,10 @@ def render(st: State, meta: dict[str, Any]) -> str:
         *ablation(st),
         "",
     ]
-    from benchmarks.tables.vision import vision_section  # it uses cell() from here
+    from benchmarks.tables.transfer import transfer_section  # these use cell() from here
+    from benchmarks.tables.vision import vision_section
 
+    out += transfer_section()
     out += vision_section()
     notes = meta.get("notes") or []
     if notes:

@@ -8,7 +8,15 @@ from typing import Any
 
 from benchmarks.tables.render import cell
 
-COMMAND = "python benchmarks/vision_lift.py --width 16 --batch 128 --steps 3000"
+FLAGS = ("width", "batch", "lr", "steps")  # the run's options that the command line shows when set
+
+
+def command(args: dict[str, str]) -> str:
+    """The vision_lift.py command line that reproduces a run recorded with `args`."""
+    flags = [f"--{k} {args[k]}" for k in FLAGS if args.get(k) not in (None, "None")]
+    return " ".join(["python benchmarks/vision_lift.py", *flags])
+
+
 RESULTS = Path(__file__).resolve().parents[1] / "results" / "vision_lift.json"  # what that command writes
 
 
@@ -29,9 +37,10 @@ def vision_section(path: Path = RESULTS) -> list[str]:
         "`robot0_eye_in_hand_image` (84×84, random 76×76 crops in training, the centre crop acting) and",
         "the proprioception `robot0_eef_pos`, `robot0_eef_quat`, `robot0_gripper_qpos`: no object state.",
         f"Each camera goes through the task's own small CNN (GroupNorm, spatial softmax; first conv {args.get('width')}",
-        f"channels), batch {args.get('batch')}, {args.get('steps')} steps per stage, {args.get('demos')} scripted demos",
+        f"channels), batch {args.get('batch')}, peak lr {args.get('lr') if args.get('lr') not in (None, 'None') else '1e-3'}, "  # runs before --lr trained at 1e-3
+        f"{args.get('steps')} steps per stage, {args.get('demos')} scripted demos",
         f"per task, rendered live with both cameras. Evaluations place episode i at episode_seed({args.get('eval_seed', 0)}, i).",
-        f"Command: `{COMMAND}` (resumable by phase; data in `paper-work/vision_lift`).",
+        f"Command: `{command(args)}` (resumable by phase; data in `paper-work/vision_lift`).",
         "",
         "| Phase | Wall | Detail |",
         "|---|---|---|",
