@@ -302,6 +302,19 @@ def _units() -> list[Unit]:
             "bread/d0-t8-2k", "bread", "transfer", "can/chain-lr3", 2 * steps, "t8 from can/chain-lr3", **now
         )
     )
+    # transfer trains 1.5% of the parameters: does it take a higher lr still (as adapter methods do)?
+    u.append(
+        Unit(
+            "stack/d0-t8-lr1e2",
+            "stack",
+            "transfer",
+            "can/chain-lr3",
+            steps,
+            "t8 from can/chain-lr3, transfer_lr 1e-2",
+            train={"transfer_lr": 1e-2},
+            stage_opts={**t8},
+        )
+    )
     u.append(
         Unit("bread/scratch-lr3", "bread", "base", None, steps, "from scratch, lr 3e-3", train={"lr": 3e-3})
     )

@@ -10,6 +10,7 @@ from sdp.data.types import canonical_obs_key
 
 TASK_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]{0,63}$")
 CROP_FRACTION = 76 / 84  # Diffusion Policy's crop: 76x76 windows of 84x84 frames
+VISION_TEMPERATURE = 0.1  # TaskSpec.vision_temperature of new camera tasks (sdp.pipeline.task_spec_for): see vision.py
 
 
 def _from_dict(cls: Any, data: dict[str, Any]) -> Any:
@@ -33,6 +34,9 @@ class TaskSpec:
     cameras: list[str] = field(default_factory=list)  # camera keys (`agentview_image`), uint8 H x W x 3
     image_size: tuple[int, int] = (84, 84)  # (H, W) of every camera's frames
     crop_size: tuple[int, int] | None = None  # (h, w) crop: random in training, centre acting; None: 76/84
+    # spatial softmax temperature of the task's cameras (sdp/vision.py): keypoint maps / T. 1.0 is
+    # robomimic's and what tasks saved before this field ran; new camera tasks get VISION_TEMPERATURE
+    vision_temperature: float = 1.0
 
     def __post_init__(self) -> None:
         if not TASK_NAME_RE.match(self.name):
@@ -53,6 +57,8 @@ class TaskSpec:
             raise ValueError(f"action_dim must be positive, got {self.action_dim}")
         if self.encoder_hidden < 0:
             raise ValueError(f"encoder_hidden must be >= 0, got {self.encoder_hidden}")
+        if not self.vision_temperature > 0:
+            raise ValueError(f"vision_temperature must be positive, got {self.vision_temperature}")
         if self.ffn_adapter < 0:
             raise ValueError(f"ffn_adapter must be >= 0, got {self.ffn_adapter}")
         if self.action_names is not None:
@@ -180,7 +186,10 @@ class TrainConfig:
     steps: int = 3000  # optimizer steps (ignored when epochs is set)
     epochs: int | None = None  # if set, train this many passes over the training windows
     batch_size: int = 256  # windows per step (per task per step in multitask)
-    lr: float = 1e-3  # peak learning rate; 1e-4 (the paper's) converges too slowly for CPU budgets
+    # peak learning rate; 1e-4 (the paper's) converges too slowly for CPU budgets. 3e-3 since session 7:
+    # lift 3000 -> can 3000 steps on 100 default demos gave can 0.88 [0.76, 0.94] at 1e-3 and 0.98
+    # [0.90, 1.00] at 3e-3 (lift 1.00 at both; stack from scratch, 1000 steps: 0.68 -> 0.90)
+    lr: float = 3e-3
     # peak learning rate of transfer stages, which train ~1.5% of the parameters (None: `lr`). On stack
     # from a lift -> can library, 1000 steps: 0.48 at 1e-3, 0.78 at 3e-3; scratch 0.68 and 0.90 (transfer_study.md)
     transfer_lr: float | None = 3e-3

@@ -11,7 +11,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 from sdp.artifacts import StageOutputs, export_stage
-from sdp.config import ModelConfig, TaskSpec, TrainConfig
+from sdp.config import VISION_TEMPERATURE, ModelConfig, TaskSpec, TrainConfig
 from sdp.data.dataset import WindowDataset, split_episodes
 from sdp.data.types import DEFAULT_OBS_KEYS, DatasetError, DemoSet, canonical_obs_key, is_image_key
 from sdp.normalizer import Normalizer
@@ -102,7 +102,11 @@ def task_spec_for(
             f"the cameras {cameras} have different frame sizes {sorted(sizes)}", field=cameras[0]
         )
     env = env or demos.env_args.get("env_name") or None
-    extra = {"cameras": cameras, "image_size": sizes.pop()} if cameras else {}
+    extra = (
+        {"cameras": cameras, "image_size": sizes.pop(), "vision_temperature": VISION_TEMPERATURE}
+        if cameras
+        else {}
+    )
     return TaskSpec(
         name=name,
         obs_dims={k: dims[k] for k in keys},
@@ -140,6 +144,7 @@ def run_stage(
     encoder_hidden: int | None = None,
     norm_adapters: bool | None = None,
     ffn_adapter: int | None = None,
+    vision_temperature: float | None = None,
 ) -> StageResult:
     """Add the task(s) in `demos` to `policy` for `stage`, train, compute usage, and package it all.
 
@@ -176,6 +181,8 @@ def run_stage(
         spec.encoder_hidden, spec.norm_adapters = hidden, norm_adapters
         default_ffn = transfer_ffn_adapter(policy.cfg) if stage is Stage.TRANSFER else 0
         spec.ffn_adapter = default_ffn if ffn_adapter is None else ffn_adapter
+        if spec.cameras and vision_temperature is not None:
+            spec.vision_temperature = vision_temperature
         tr, va, norm = prepare(spec, d, policy.cfg, train_cfg.val_fraction, train_cfg.seed)
         specs.append(spec)
         train_sets[name], norms[name] = tr, norm

@@ -4,9 +4,18 @@ Each camera's uint8 (H, W, 3) frames are cropped (a random crop per frame in tra
 crop at inference, as Diffusion Policy's CropRandomizer), scaled to [0, 1], and go through a conv
 trunk with GroupNorm (no BatchNorm: its running statistics would drift with the batch, and EMA
 weights would not match them) and a spatial softmax (robomimic's SpatialSoftmax): per keypoint
-channel, the expected (x, y) of its softmax over the image, in [-1, 1]. A camera gives
+channel, the expected (x, y) of its softmax over the image, in [-1, 1], at the task's temperature
+(`TaskSpec.vision_temperature`: softmax(maps / T)). A camera gives
 2 * `vision_keypoints` features per frame; the task's ObsEncoder (sdp/denoiser.py) maps them, with
 the normalised low-dim keys, to its observation tokens.
+
+The temperature: robomimic's 1.0 left our small CNN's keypoint maps almost flat (spatial std about
+0.2 at initialisation), so every frame gave nearly the same features (their std over frames 0.003)
+and an image lift policy learned to ignore its cameras: after 3000 steps, replacing its frames with
+another demo's or with zeros changed its actions by < 1e-5, and it succeeded 0.42 on lift, what
+proprioception alone gets. At T = 0.1 (the default for new camera tasks, `sdp.config.
+VISION_TEMPERATURE`) the features spread 30x more and the same short stage relies on its frames
+(`benchmarks/vision_probe.py`). Tasks saved before the field existed keep 1.0.
 
 Trunks (`ModelConfig.vision_encoder`):
 - "cnn" (default): three 3x3 convs (w, 2w, 2w channels, each of stride 2), in the spirit of
@@ -105,8 +114,10 @@ class SpatialSoftmax(nn.Module):
         super().__init__()
         self.keypoints = nn.Conv2d(channels, keypoints, 1)
 
-    def forward(self, x: Tensor) -> Tensor:
+    def forward(self, x: Tensor, temperature: float = 1.0) -> Tensor:
         maps = self.keypoints(x)  # (N, K, h, w)
+        if temperature != 1.0:
+            maps = maps / temperature
         N, K, h, w = maps.shape
         p = torch.softmax(maps.reshape(N, K, h * w), dim=-1).view(N, K, h, w)
         ys = torch.linspace(-1.0, 1.0, h, device=x.device, dtype=p.dtype)
@@ -127,15 +138,17 @@ class CameraEncoder(nn.Module):
         self.pool = SpatialSoftmax(self.trunk.out_channels, cfg.vision_keypoints)
         self.out_features = 2 * cfg.vision_keypoints
 
-    def _one(self, x: Tensor) -> Tensor:
-        return self.pool(self.trunk(x))
+    def _one(self, x: Tensor, temperature: float) -> Tensor:
+        return self.pool(self.trunk(x), temperature)
 
-    def forward(self, frames: Tensor) -> Tensor:
+    def forward(self, frames: Tensor, temperature: float = 1.0) -> Tensor:
+        """`temperature`: the task's spatial softmax temperature (TaskSpec.vision_temperature)."""
         x = frames.permute(0, 3, 1, 2).float().div_(255.0)  # (N, 3, h, w) in [0, 1]
         x = x.contiguous(memory_format=torch.channels_last)
         if torch.is_grad_enabled():
-            return self._one(x)  # training: one batched pass
-        return torch.cat([self._one(x[i : i + 1]) for i in range(x.shape[0])])  # exact: frame by frame
+            return self._one(x, temperature)  # training: one batched pass
+        # exact: frame by frame
+        return torch.cat([self._one(x[i : i + 1], temperature) for i in range(x.shape[0])])
 
 
 def crop(frames: Tensor, size: tuple[int, int], random: bool) -> Tensor:
@@ -168,6 +181,7 @@ class TaskVision(nn.Module):
         self.keys = list(spec.cameras)
         self.crop_size: tuple[int, int] = tuple(spec.crop_size or spec.image_size)  # type: ignore[assignment]
         self.feature_dim = len(self.keys) * 2 * cfg.vision_keypoints
+        self.temperature = float(spec.vision_temperature)
         # per camera, in spec.cameras order (indexed: camera keys may hold dots, ModuleDict names may not)
         self.encoders = (
             nn.ModuleList() if cfg.vision_shared else nn.ModuleList(CameraEncoder(cfg) for _ in self.keys)
@@ -184,5 +198,5 @@ class TaskVision(nn.Module):
             enc = self.encoders[i] if len(self.encoders) else shared
             if enc is None:
                 raise ValueError("vision_shared: the model's shared camera encoder was not passed")
-            feats.append(enc(x).view(B, To, -1))  # (B, To, 2K)
+            feats.append(enc(x, self.temperature).view(B, To, -1))  # (B, To, 2K)
         return torch.cat(feats, dim=-1)

@@ -34,8 +34,11 @@ pytestmark = pytest.mark.slow
 STEPS = 600
 SEED = 0
 MODEL = ModelConfig(n_layer=2, n_emb=64, n_head=4, expert_hidden=64, n_experts=4, n_new_experts=4)
+# lr 1e-3, the default when the numbers above were measured. At the default since session 7 (3e-3)
+# this tiny setup (8 demos, 600 steps) gave continual 0.0187 / scratch 0.0133 (1.40): the continual
+# stage's raw weights reached a train loss of 0.0064 while its EMA weights (decay 0.995) lagged them.
 TRAIN = TrainConfig(
-    steps=STEPS, batch_size=64, warmup_steps=20, val_fraction=0.0, progress_every=50, seed=SEED
+    steps=STEPS, batch_size=64, lr=1e-3, warmup_steps=20, val_fraction=0.0, progress_every=50, seed=SEED
 )
 OBS_KEYS = {"arm6": [STATE_KEY]}
 

@@ -10,12 +10,12 @@ import torch
 
 from sdp.artifacts import Artifact, ArtifactIntegrityError, build_policy, export_stage, golden_tensors, load
 from sdp.bundle import load_bundle, write_bundle
-from sdp.config import ModelConfig, TaskSpec, TrainConfig
+from sdp.config import VISION_TEMPERATURE, ModelConfig, TaskSpec, TrainConfig
 from sdp.data.dataset import WindowDataset
 from sdp.data.robomimic import read_demos, write_demos
 from sdp.data.synthetic import synthetic_image_demos
 from sdp.normalizer import Normalizer
-from sdp.pipeline import run_stage
+from sdp.pipeline import run_stage, task_spec_for
 from sdp.policy import ObsError, SparseDiffusionPolicy
 from sdp.stages import Stage, add_task
 from sdp.train import train
@@ -123,6 +123,37 @@ def test_encoder_features_do_not_depend_on_the_batch(kind: str) -> None:
     with torch.enable_grad():
         enc(x).sum().backward()  # the training path: one batched pass with gradients
     assert all(p.grad is not None for p in enc.parameters())
+
+
+def test_spatial_softmax_temperature_is_the_tasks_and_old_specs_keep_one() -> None:
+    old = TaskSpec("a", {}, cameras=CAMS[:1], image_size=(32, 32)).to_dict()
+    del old["vision_temperature"]  # a spec saved before the field existed
+    assert TaskSpec.from_dict(old).vision_temperature == 1.0  # robomimic's, what it trained with
+    with pytest.raises(ValueError, match="vision_temperature"):
+        TaskSpec("b", {}, cameras=CAMS[:1], vision_temperature=0.0)
+    demos = synthetic_image_demos(n_episodes=2, length=8, size=32, cameras=tuple(CAMS[:1]), seed=0)
+    new = task_spec_for("c", demos, ["robot0_gripper_qpos", CAMS[0]])
+    assert new.vision_temperature == VISION_TEMPERATURE == 0.1  # a new camera task gets the default
+
+    cfg = ModelConfig(vision_width=8, vision_keypoints=4)
+    enc = CameraEncoder(cfg).eval()
+    x = frames(6, To=1, size=28).squeeze(1)
+    with torch.no_grad():
+        maps = enc.pool.keypoints(enc.trunk(x.permute(0, 3, 1, 2).float().div(255.0)))
+        N, K, h, w = maps.shape
+        for t in (1.0, 0.1):  # the expected keypoint position under softmax(maps / T)
+            p = torch.softmax(maps.reshape(N, K, h * w) / t, dim=-1).view(N, K, h, w)
+            ex = (p.sum(2) * torch.linspace(-1, 1, w)).sum(-1)
+            assert torch.allclose(enc(x, t).view(N, K, 2)[..., 0], ex, atol=1e-6)
+        # a lower temperature sharpens the maps: features spread more from frame to frame
+        assert enc(x, 0.1).std(0).mean() > 3 * enc(x, 1.0).std(0).mean()
+    spec = TaskSpec(
+        "d", {}, cameras=CAMS[:1], image_size=(32, 32), crop_size=(28, 28), vision_temperature=0.1
+    )
+    vis = TaskVision(spec, cfg).eval()
+    vis.encoders[0].load_state_dict(enc.state_dict())
+    with torch.no_grad():
+        assert torch.equal(vis({CAMS[0]: x[:, None]})[:, 0], enc(x, 0.1))  # the task's temperature is used
 
 
 def test_encoder_trainable_per_stage(vis_cfg: ModelConfig) -> None:
