@@ -10,7 +10,9 @@ from sdp.data.types import canonical_obs_key
 
 TASK_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]{0,63}$")
 CROP_FRACTION = 76 / 84  # Diffusion Policy's crop: 76x76 windows of 84x84 frames
-VISION_TEMPERATURE = 0.1  # TaskSpec.vision_temperature of new camera tasks (sdp.pipeline.task_spec_for): see vision.py
+VISION_TEMPERATURE = (
+    0.1  # TaskSpec.vision_temperature of new camera tasks (sdp.pipeline.task_spec_for): see vision.py
+)
 
 
 def _from_dict(cls: Any, data: dict[str, Any]) -> Any:
