@@ -315,6 +315,19 @@ def _units() -> list[Unit]:
             stage_opts={**t8},
         )
     )
+    for task, lr in (("stack", 3e-2), ("bread", 1e-2)):
+        u.append(
+            Unit(
+                f"{task}/d0-t8-lr{lr:.0e}".replace("-0", ""),
+                task,
+                "transfer",
+                "can/chain-lr3",
+                steps,
+                f"t8 from can/chain-lr3, transfer_lr {lr:g}",
+                train={"transfer_lr": lr},
+                stage_opts={**t8},
+            )
+        )
     u.append(
         Unit("bread/scratch-lr3", "bread", "base", None, steps, "from scratch, lr 3e-3", train={"lr": 3e-3})
     )
