@@ -29,6 +29,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks.tables.service_run import Service, wait_job  # noqa: E402
+from sdp.config import VISION_TEMPERATURE  # noqa: E402
 from sdp.data.robomimic import write_demos  # noqa: E402
 from sdp.sim.cameras import DEFAULT_CAMERAS, Cameras  # noqa: E402
 from sdp.sim.scripted import collect_demos  # noqa: E402
@@ -137,7 +138,10 @@ def main() -> None:
     # Resumable: every finished phase is saved at once, and a rerun skips the phases already in the file
     # (the registry lives in <data-dir>/service, so the tasks learnt so far are still there).
     report: dict[str, Any] = json.loads(out.read_text()) if out.exists() else {}
-    report.update(args={k: str(v) for k, v in vars(args).items()}, keys=KEYS)
+    # the spatial softmax temperature the service gives new camera tasks (TaskSpec.vision_temperature)
+    report.update(
+        args={k: str(v) for k, v in vars(args).items()}, keys=KEYS, vision_temperature=VISION_TEMPERATURE
+    )
 
     def phase(path: tuple[str, str], fn: Any) -> None:
         section = report.setdefault(path[0], {})

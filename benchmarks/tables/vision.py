@@ -36,7 +36,8 @@ def vision_section(path: Path = RESULTS) -> list[str]:
         "Through the service (`sdp serve`, learn and evaluate jobs). The tasks observe `agentview_image` and",
         "`robot0_eye_in_hand_image` (84×84, random 76×76 crops in training, the centre crop acting) and",
         "the proprioception `robot0_eef_pos`, `robot0_eef_quat`, `robot0_gripper_qpos`: no object state.",
-        f"Each camera goes through the task's own small CNN (GroupNorm, spatial softmax; first conv {args.get('width')}",
+        f"Each camera goes through the task's own small CNN (GroupNorm, spatial softmax at temperature "
+        f"{r.get('vision_temperature', 1.0)}; first conv {args.get('width')}",
         f"channels), batch {args.get('batch')}, peak lr {args.get('lr') if args.get('lr') not in (None, 'None') else '1e-3'}, "  # runs before --lr trained at 1e-3
         f"{args.get('steps')} steps per stage, {args.get('demos')} scripted demos",
         f"per task, rendered live with both cameras. Evaluations place episode i at episode_seed({args.get('eval_seed', 0)}, i).",
