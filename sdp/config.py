@@ -192,9 +192,10 @@ class TrainConfig:
     # lift 3000 -> can 3000 steps on 100 default demos gave can 0.88 [0.76, 0.94] at 1e-3 and 0.98
     # [0.90, 1.00] at 3e-3 (lift 1.00 at both; stack from scratch, 1000 steps: 0.68 -> 0.90)
     lr: float = 3e-3
-    # peak learning rate of transfer stages, which train ~1.5% of the parameters (None: `lr`). On stack
-    # from a lift -> can library, 1000 steps: 0.48 at 1e-3, 0.78 at 3e-3; scratch 0.68 and 0.90 (transfer_study.md)
-    transfer_lr: float | None = 3e-3
+    # peak learning rate of transfer stages, which train ~1.5% of the parameters (None: `lr`). From the
+    # lr-3e-3 lift -> can chain, 1000 steps (transfer_study.md, session 7): stack 0.76 at 3e-3, 0.84 at
+    # 1e-2 (scratch 0.90 at 3e-3); bread 0.76 at 3e-3, 0.82 at 1e-2 (scratch 0.60)
+    transfer_lr: float | None = 1e-2
     weight_decay: float = 1e-3  # AdamW weight decay on matrices (not on norms, biases, embeddings)
     betas: tuple[float, float] = (0.9, 0.95)  # AdamW betas
     warmup_steps: int = 100  # linear warmup before the cosine decay

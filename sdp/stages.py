@@ -25,8 +25,9 @@ Transfer, as `sdp.pipeline.run_stage` runs it (the service's `mode=transfer`):
   sdp/denoiser.py, FFNAdapter; 2 d r + r + d per layer), nothing else: 57,536 of 3.90M
   parameters (1.47%) for stack on the default model, 33,408 of them the FFN adapters
   (docs/transfer_study.md measured each part: the adapters took stack from 0.10 to 0.48);
-- trains at `TrainConfig.transfer_lr` (3e-3, as every stage's `lr` now): the adapters took stack
-  from 0.48 at 1e-3 to 0.78 at 3e-3 (from scratch: 0.68 at 1e-3, 0.90 at 3e-3);
+- trains at `TrainConfig.transfer_lr` (1e-2; other stages `lr`, 3e-3): from the default lift -> can
+  chain at 1000 steps, stack 0.76 at 3e-3 and 0.84 at 1e-2 (from scratch at 3e-3: 0.90), bread 0.76
+  and 0.82 (from scratch: 0.60);
 - starts them from the most similar task in the library (sdp/transfer.py: the encoder rows of the
   shared observation keys, the router scores, the action range), so a sibling task begins as its
   source's policy;
