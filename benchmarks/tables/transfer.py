@@ -17,8 +17,11 @@ PAIRS = [
     ("stack", "stack/dlib-t8-lr3", "stack/scratch-lr3"),
     ("stack", "stack/dlib-t8-lr3", "stack/scratch"),
     ("stack", "stack/d0-t8", "stack/scratch-lr3"),
+    ("stack", "stack/d0-t8-lr1e2", "stack/scratch-lr3"),  # transfer_lr 1e-2: the default since session 7
+    ("stack", "stack/d0-t8-lr3e2", "stack/scratch-lr3"),
     ("bread", "bread/dlib-t8-2k", "bread/scratch-2k"),
     ("bread", "bread/d0-t8", "bread/scratch-lr3"),
+    ("bread", "bread/d0-t8-lr1e2", "bread/scratch-lr3"),
     ("bread", "bread/d0-t8-2k", "bread/scratch-lr3-2k"),
 ]
 
