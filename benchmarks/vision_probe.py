@@ -29,6 +29,7 @@ from typing import Any  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from benchmarks.vision_lift import KEYS  # noqa: E402 - the keys of its run
 from sdp.bundle import TaskPolicy  # noqa: E402
 from sdp.config import ModelConfig, TrainConfig  # noqa: E402
 from sdp.data.robomimic import read_demos  # noqa: E402
@@ -36,14 +37,6 @@ from sdp.data.types import DemoSet  # noqa: E402
 from sdp.machine import cpu_model  # noqa: E402
 from sdp.pipeline import run_stage  # noqa: E402
 from sdp.policy import SparseDiffusionPolicy  # noqa: E402
-
-KEYS = [
-    "robot0_eef_pos",
-    "robot0_eef_quat",
-    "robot0_gripper_qpos",
-    "agentview_image",
-    "robot0_eye_in_hand_image",
-]
 
 
 def history(demos: DemoSet, e: int, t: int, To: int, frames_from: int | None = None) -> dict[str, np.ndarray]:
