@@ -42,11 +42,12 @@ from service.cli.remote import check_finished, console, follow_job
 # (task, learn mode): lift on an empty registry is a base stage
 STAGES = [("lift", "auto"), ("can", "continual"), ("bread", "transfer")]
 STAGE_KIND = {"auto": "base", "continual": "continual", "transfer": "transfer"}
-# Measured on a clean clone (2-core Xeon, 2026-12-15, session 6): lift 2000 / can 2000 / bread 2000
-# printed lift 100%, can 95% and bread (transfer) 80% of 20 episodes (then on seed 0, the demos' own
-# placements; on seed 100000, n=50: lift 1.00, can 0.94, bread 0.78), in 66 min of a host that a vision
-# training run, a test suite and the transfer study shared (training at 426-756 samples/s). With lift
-# at 1000 steps (session 5) can reached only 40% and bread 35%: the lift trunk is frozen for every
+# Measured on a clean clone (2-core Xeon, 2026-12-15, session 7, lr 3e-3, transfer_lr 1e-2, FFN
+# adapters): lift 2000 / can 2000 / bread 2000 printed lift 100%, can 85% and bread (transfer) 80% of
+# 20 episodes on new placements (seed 100000), in about 47 min (12 of them .venv and demos) with the
+# CI suite running beside it for 16 min (training at 896-1,004 samples/s). Session 6 (lr 1e-3): lift
+# 100%, can 95%, bread 80%, on the demos' own placements, 66 min. With lift at 1000 steps (session 5,
+# lr 1e-3) can reached only 40% and bread 35%: the lift trunk is frozen for every
 # later stage, so it must be trained well. `--steps N` sets every stage.
 # Every stage records its success curve at 3 points (step 0, half-way, the end; `curve_episodes` each).
 FULL = {
