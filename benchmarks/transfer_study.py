@@ -462,6 +462,7 @@ class Study:
             "loss_history": res.train.history[:: max(1, len(res.train.history) // 40)],
             "val_history": res.train.val_history,
             "selected_step": res.train.selected_step,
+            "lr": cfg.transfer_lr if unit.stage == "transfer" and cfg.transfer_lr is not None else cfg.lr,
             "params": policy.param_counts(unit.task.split("+")[0]),
         }
         snapshot.save(policy, self.folder(unit.name))

@@ -29,7 +29,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks.tables.service_run import Service, wait_job  # noqa: E402
-from sdp.config import VISION_TEMPERATURE  # noqa: E402
+from sdp.config import VISION_TEMPERATURE, TrainConfig  # noqa: E402
 from sdp.data.robomimic import write_demos  # noqa: E402
 from sdp.sim.cameras import DEFAULT_CAMERAS, Cameras  # noqa: E402
 from sdp.sim.scripted import collect_demos  # noqa: E402
@@ -106,7 +106,9 @@ def main() -> None:
         "--width", type=int, default=None, help="channels of the cnn's first conv (default: ModelConfig's)"
     )
     ap.add_argument("--batch", type=int, default=256)
-    ap.add_argument("--lr", type=float, default=None, help="peak learning rate (default: TrainConfig's)")
+    ap.add_argument(
+        "--lr", type=float, default=TrainConfig().lr, help="peak learning rate (default: TrainConfig's)"
+    )
     ap.add_argument("--max-steps", type=int, default=None, help="episode step cap (default: the task's)")
     ap.add_argument("--seed", type=int, default=0, help="the demos' seed")
     ap.add_argument(
@@ -130,9 +132,13 @@ def main() -> None:
     args = ap.parse_args()
     d = args.data_dir
     d.mkdir(parents=True, exist_ok=True)
+
+    def frames_file(task: str) -> Path:  # the task's demos with both cameras, rendered once
+        return d / f"{task}_im{args.size}.hdf5"
+
     if args.render:
         t = args.render
-        print(json.dumps(render(t, args.demos, args.size, d / f"{t}_im{args.size}.hdf5", args.seed)))
+        print(json.dumps(render(t, args.demos, args.size, frames_file(t), args.seed)))
         return
     out = d / "vision_lift.json"
     # Resumable: every finished phase is saved at once, and a rerun skips the phases already in the file
@@ -152,27 +158,26 @@ def main() -> None:
         out.write_text(json.dumps(report, indent=2))
 
     def rendered(t: str) -> None:
-        phase(
-            ("render", t), lambda: render(t, args.demos, args.size, d / f"{t}_im{args.size}.hdf5", args.seed)
-        )
+        phase(("render", t), lambda: render(t, args.demos, args.size, frames_file(t), args.seed))
 
     if args.only == "render":
-        rendered("lift"), rendered("can")
+        rendered("lift")
+        rendered("can")
         return
     model = {"vision_encoder": args.encoder, **({"vision_width": args.width} if args.width else {})}
     env = {
         "SDP_MODEL_CONFIG": json.dumps(model),
-        "SDP_TRAIN_CONFIG": json.dumps({"batch_size": args.batch, **({"lr": args.lr} if args.lr else {})}),
+        "SDP_TRAIN_CONFIG": json.dumps({"batch_size": args.batch, "lr": args.lr}),
     }
     ev = lambda t: lambda: evaluated(client, t, args.episodes, args.eval_seed, args.max_steps)  # noqa: E731
     with Service(d / "service", env) as client:
         rendered("lift")
-        phase(("lift", "train"), lambda: learn(client, "lift", d / f"lift_im{args.size}.hdf5", args.steps))
+        phase(("lift", "train"), lambda: learn(client, "lift", frames_file("lift"), args.steps))
         phase(("lift", "evaluate"), ev("lift"))
         if args.only == "lift":
             return
         rendered("can")
-        phase(("can", "train"), lambda: learn(client, "can", d / f"can_im{args.size}.hdf5", args.steps))
+        phase(("can", "train"), lambda: learn(client, "can", frames_file("can"), args.steps))
         phase(("can", "evaluate"), ev("can"))
         phase(("lift_after_can", "evaluate"), ev("lift"))
     same = (

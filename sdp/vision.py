@@ -115,9 +115,7 @@ class SpatialSoftmax(nn.Module):
         self.keypoints = nn.Conv2d(channels, keypoints, 1)
 
     def forward(self, x: Tensor, temperature: float = 1.0) -> Tensor:
-        maps = self.keypoints(x)  # (N, K, h, w)
-        if temperature != 1.0:
-            maps = maps / temperature
+        maps = self.keypoints(x) / temperature  # (N, K, h, w); x / 1.0 is x, bit for bit
         N, K, h, w = maps.shape
         p = torch.softmax(maps.reshape(N, K, h * w), dim=-1).view(N, K, h, w)
         ys = torch.linspace(-1.0, 1.0, h, device=x.device, dtype=p.dtype)

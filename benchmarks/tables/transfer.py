@@ -8,9 +8,11 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks.tables.render import cell
+from sdp.sim.stats import wilson_interval
 
-RESULTS = Path(__file__).resolve().parents[1] / "results" / "transfer_study.json"
-STAGE_STEPS = Path(__file__).resolve().parents[1] / "results" / "stage_steps.json"
+RESULTS_DIR = Path(__file__).resolve().parents[1] / "results"
+RESULTS = RESULTS_DIR / "transfer_study.json"
+STAGE_STEPS = RESULTS_DIR / "stage_steps.json"
 
 # (target, transfer unit, from-scratch unit at the same steps): Table B's rows, where both are recorded
 PAIRS = [
@@ -27,6 +29,10 @@ PAIRS = [
 
 
 def _lr(rec: dict[str, Any]) -> float:
+    """The peak lr the unit trained at: recorded by the study since session 7; before, the unit's
+    overrides over the default of the time (1e-3)."""
+    if "lr" in (rec.get("train") or {}):
+        return float(rec["train"]["lr"])
     train = rec["unit"].get("train") or {}
     lr = train.get("lr", 1e-3)
     return float(train.get("transfer_lr", lr)) if rec["unit"]["stage"] == "transfer" else float(lr)
@@ -75,8 +81,6 @@ def mi_table(units: dict[str, Any]) -> list[str]:
         pooled[arm][1] += f["n_episodes"]
         mi = ", ".join(f"{x:.3f}" for x in (rec.get("mi") or {}).get("frequency", []))
         lines.append(f"| {seed} | {arm} | {cell(f)} | {mi} |")
-    from sdp.sim.stats import wilson_interval
-
     for arm, (k, n) in pooled.items():
         if n:
             lo, hi = wilson_interval(k, n)
