@@ -21,6 +21,8 @@ from tests.workers.harness import Stack, dataset_bytes, lift_like_dataset, regis
 
 pytestmark = pytest.mark.timeout(600)
 
+BASE_STEPS = 150  # task a's base stage (the `base` fixture)
+
 
 def actions(reg: Registry, task: str) -> torch.Tensor:
     """The served version's actions for fixed observations and noise."""
@@ -58,9 +60,13 @@ def has_task(reg: Registry, task: str) -> bool:
 
 @pytest.fixture(scope="module")
 def base(stack: Stack) -> tuple[JobInfo, JobInfo]:
-    """Task a's base stage, which every other test builds on: (the job while running, at its end)."""
-    a = stack.learn("a", dataset_bytes(0), mode="base", steps=20)
-    seen = stack.wait(a, lambda j: j.status == "running" and j.progress.get("step", 0) > 0)
+    """Task a's base stage, which every other test builds on: (the job while running, at its end).
+
+    BASE_STEPS is sized so that training outlasts several progress intervals (0.5 s in the harness)
+    on a fast host too: at 20 steps a CI host finished training before its first mid-run write, and
+    the only write with a step was the last one, moments before the job ended."""
+    a = stack.learn("a", dataset_bytes(0), mode="base", steps=BASE_STEPS)
+    seen = stack.wait(a, lambda j: j.status == "running" and 0 < j.progress.get("step", 0) < BASE_STEPS)
     return seen, stack.wait(a)
 
 
@@ -69,7 +75,7 @@ def test_two_stages_at_once_on_two_workers(stack: Stack, base: tuple[JobInfo, Jo
     gets its own expert ids, each router sees only its own new experts, and A never changes."""
     reg = stack.registry
     seen, job_a = base
-    assert seen.progress["total_steps"] == 20 and "loss" in seen.progress and "eta_s" in seen.progress
+    assert seen.progress["total_steps"] == BASE_STEPS and "loss" in seen.progress and "eta_s" in seen.progress
     assert job_a.status == "succeeded", job_a.error
     assert job_a.result["experts"] == [0, 1, 2, 3] and job_a.result["golden_check"]["ok"]
     before = actions(reg, "a")
