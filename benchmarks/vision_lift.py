@@ -60,19 +60,22 @@ def render(task: str, n: int, size: int, out: Path, seed: int) -> dict[str, Any]
     return rec
 
 
-def learn(client: Any, task: str, dataset: Path, steps: int) -> dict[str, Any]:
+def learn(client: Any, task: str, dataset: Path, steps: int, curve: dict[str, Any]) -> dict[str, Any]:
+    """`curve`: the learn call's eval_every / eval_episodes / eval_seed (empty: no curve)."""
     t0 = time.perf_counter()
-    job = wait_job(client, client.learn(task, dataset, steps=steps, obs_keys=KEYS), f"learn {task}")
+    job = wait_job(client, client.learn(task, dataset, steps=steps, obs_keys=KEYS, **curve), f"learn {task}")
     res = job.get("result") or {}
     keep = (
         "stage",
         "version",
         "steps",
         "final_loss",
+        "val_loss",
         "train_wall_s",
         "samples_per_s",
         "params",
         "golden_check",
+        "curve",
     )
     return {"wall_s": time.perf_counter() - t0, **{k: res[k] for k in keep if k in res}}
 
@@ -110,6 +113,15 @@ def main() -> None:
         "--lr", type=float, default=TrainConfig().lr, help="peak learning rate (default: TrainConfig's)"
     )
     ap.add_argument("--max-steps", type=int, default=None, help="episode step cap (default: the task's)")
+    ap.add_argument(
+        "--eval-every",
+        type=int,
+        default=None,
+        help="record each stage's success curve every this many steps (the learn call's eval_every)",
+    )
+    ap.add_argument(
+        "--eval-episodes", type=int, default=10, help="episodes per curve point (with --eval-every)"
+    )
     ap.add_argument("--seed", type=int, default=0, help="the demos' seed")
     ap.add_argument(
         "--eval-seed",
@@ -169,15 +181,20 @@ def main() -> None:
         "SDP_MODEL_CONFIG": json.dumps(model),
         "SDP_TRAIN_CONFIG": json.dumps({"batch_size": args.batch, "lr": args.lr}),
     }
+    curve: dict[str, Any] = (
+        {"eval_every": args.eval_every, "eval_episodes": args.eval_episodes, "eval_seed": args.eval_seed}
+        if args.eval_every
+        else {}
+    )
     ev = lambda t: lambda: evaluated(client, t, args.episodes, args.eval_seed, args.max_steps)  # noqa: E731
     with Service(d / "service", env) as client:
         rendered("lift")
-        phase(("lift", "train"), lambda: learn(client, "lift", frames_file("lift"), args.steps))
+        phase(("lift", "train"), lambda: learn(client, "lift", frames_file("lift"), args.steps, curve))
         phase(("lift", "evaluate"), ev("lift"))
         if args.only == "lift":
             return
         rendered("can")
-        phase(("can", "train"), lambda: learn(client, "can", frames_file("can"), args.steps))
+        phase(("can", "train"), lambda: learn(client, "can", frames_file("can"), args.steps, curve))
         phase(("can", "evaluate"), ev("can"))
         phase(("lift_after_can", "evaluate"), ev("lift"))
     same = (
