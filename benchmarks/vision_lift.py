@@ -10,7 +10,7 @@ agentview_image, robot0_eye_in_hand_image, robot0_eef_pos, robot0_eef_quat, robo
 no object state), evaluate (an evaluate job: robosuite rollouts rendering the task's cameras).
 Then can the same way as a continual stage, and lift evaluated again on the same seeds.
 
-Writes <data-dir>/vision_lift.json (default paper-work/vision_lift), and at the end a copy in
+Writes <data-dir>/vision_lift.json (default paper-work/vision_lift), and after every phase a copy in
 benchmarks/results/vision_lift.json: wall times, training samples/s, success rates with Wilson 95%
 intervals, each evaluation's rendering share, and the continual stage's golden check. The data dir
 keeps the demos and the registry: a second run reuses the demo files.
@@ -29,7 +29,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks.tables.service_run import Service, wait_job  # noqa: E402
-from sdp.config import VISION_TEMPERATURE, TrainConfig  # noqa: E402
+from sdp.config import VISION_TEMPERATURE, ModelConfig, TrainConfig  # noqa: E402
 from sdp.data.robomimic import write_demos  # noqa: E402
 from sdp.sim.cameras import DEFAULT_CAMERAS, Cameras  # noqa: E402
 from sdp.sim.scripted import collect_demos  # noqa: E402
@@ -106,7 +106,10 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=84, help="camera frames are size x size")
     ap.add_argument("--encoder", default="cnn", choices=["cnn", "resnet18"])
     ap.add_argument(
-        "--width", type=int, default=None, help="channels of the cnn's first conv (default: ModelConfig's)"
+        "--width",
+        type=int,
+        default=ModelConfig().vision_width,
+        help="channels of the cnn's first conv (default: ModelConfig's)",
     )
     ap.add_argument("--batch", type=int, default=256)
     ap.add_argument(
@@ -161,13 +164,17 @@ def main() -> None:
         args={k: str(v) for k, v in vars(args).items()}, keys=KEYS, vision_temperature=VISION_TEMPERATURE
     )
 
+    def save() -> None:  # the run's record and its copy in benchmarks/results, after every phase
+        for f in (out, ROOT / "benchmarks" / "results" / "vision_lift.json"):
+            f.write_text(json.dumps(report, indent=2))
+
     def phase(path: tuple[str, str], fn: Any) -> None:
         section = report.setdefault(path[0], {})
         if path[1] in section:
             print(f"{path[0]} {path[1]}: done before, kept")
             return
         section[path[1]] = fn()
-        out.write_text(json.dumps(report, indent=2))
+        save()
 
     def rendered(t: str) -> None:
         phase(("render", t), lambda: render(t, args.demos, args.size, frames_file(t), args.seed))
@@ -176,7 +183,7 @@ def main() -> None:
         rendered("lift")
         rendered("can")
         return
-    model = {"vision_encoder": args.encoder, **({"vision_width": args.width} if args.width else {})}
+    model = {"vision_encoder": args.encoder, "vision_width": args.width}
     env = {
         "SDP_MODEL_CONFIG": json.dumps(model),
         "SDP_TRAIN_CONFIG": json.dumps({"batch_size": args.batch, "lr": args.lr}),
@@ -202,8 +209,7 @@ def main() -> None:
         == report["lift"]["evaluate"]["episode_success"]
     )
     report["lift_episodes_identical_after_can"] = same
-    out.write_text(json.dumps(report, indent=2))
-    (ROOT / "benchmarks" / "results" / "vision_lift.json").write_text(json.dumps(report, indent=2))
+    save()
     for t in ("lift", "can"):
         e, tr = report[t]["evaluate"], report[t]["train"]
         print(

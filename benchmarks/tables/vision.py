@@ -7,13 +7,20 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks.tables.render import cell
+from sdp.config import ModelConfig
 
-FLAGS = ("width", "batch", "lr", "steps")  # the run's options that the command line shows when set
+# the run's options that the command line shows when set
+FLAGS = ("width", "batch", "lr", "steps", "eval_every", "eval_episodes")
 
 
 def command(args: dict[str, str]) -> str:
     """The vision_lift.py command line that reproduces a run recorded with `args`."""
-    flags = [f"--{k} {args[k]}" for k in FLAGS if args.get(k) not in (None, "None")]
+    flags = [
+        f"--{k.replace('_', '-')} {args[k]}"
+        for k in FLAGS
+        if args.get(k) not in (None, "None")
+        and (k != "eval_episodes" or args.get("eval_every") not in (None, "None"))
+    ]
     return " ".join(["python benchmarks/vision_lift.py", *flags])
 
 
@@ -37,7 +44,7 @@ def vision_section(path: Path = RESULTS) -> list[str]:
         "`robot0_eye_in_hand_image` (84×84, random 76×76 crops in training, the centre crop acting) and",
         "the proprioception `robot0_eef_pos`, `robot0_eef_quat`, `robot0_gripper_qpos`: no object state.",
         f"Each camera goes through the task's own small CNN (GroupNorm, spatial softmax at temperature "
-        f"{r.get('vision_temperature', 1.0)}; first conv {args.get('width')}",
+        f"{r.get('vision_temperature', 1.0)}; first conv {args.get('width') if args.get('width') not in (None, 'None') else ModelConfig().vision_width}",
         f"channels), batch {args.get('batch')}, peak lr {args.get('lr') if args.get('lr') not in (None, 'None') else '1e-3'}, "  # runs before --lr trained at 1e-3
         f"{args.get('steps')} steps per stage, {args.get('demos')} scripted demos",
         f"per task, rendered live with both cameras. Evaluations place episode i at episode_seed({args.get('eval_seed', 0)}, i).",
@@ -82,6 +89,13 @@ def vision_section(path: Path = RESULTS) -> list[str]:
         out.append(
             f"| lift, after can's stage | {cell(after)} ({'identical' if same else 'NOT identical'} episode by episode) |"
         )
+    for task in ("lift", "can"):
+        curve = ((r.get(task) or {}).get("train") or {}).get("curve")
+        if curve:
+            pts = ", ".join(f"{p['success_rate']:.2f} at {p['step']}" for p in curve)
+            out.append(
+                f"\n{task}'s success while it trained ({curve[0]['episodes']} episodes a point): {pts}."
+            )
     notes = [f"- {n}" for n in r.get("notes", [])]
     out += ["", *notes] if notes else []
     return [*out, ""]

@@ -1,0 +1,67 @@
+"""docs/results.md's camera section (benchmarks/tables/vision.py), from a vision_lift.py JSON."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from benchmarks.tables.vision import command, vision_section
+
+
+def _eval(k: int) -> dict:
+    return {"success_rate": k / 50, "ci95": [0.5, 0.9], "n_episodes": 50, "successes": k, "mean_steps": 110.0}
+
+
+def test_the_section_gives_the_command_the_phases_and_the_curve(tmp_path: Path) -> None:
+    args = {"width": "32", "batch": "128", "lr": "0.003", "steps": "3000", "demos": "100"}
+    args |= {"eval_every": "1000", "eval_episodes": "10", "eval_seed": "100000"}
+    curve = [
+        {"step": s, "success_rate": r, "episodes": 10} for s, r in ((1000, 0.3), (2000, 0.6), (3000, 0.8))
+    ]
+    run = {
+        "args": args,
+        "vision_temperature": 0.1,
+        "render": {"lift": {"wall_s": 300.0, "demos": 100, "samples": 4488}},
+        "lift": {
+            "train": {
+                "steps": 3000,
+                "samples_per_s": 150.0,
+                "stage": "base",
+                "train_wall_s": 2600.0,
+                "curve": curve,
+            },
+            "evaluate": {**_eval(41), "wall_s": 240.0, "render_share": 0.7},
+        },
+        "notes": ["a note"],
+    }
+    path = tmp_path / "vision_lift.json"
+    path.write_text(json.dumps(run))
+    text = "\n".join(vision_section(path))
+
+    cmd = "python benchmarks/vision_lift.py --width 32 --batch 128 --lr 0.003 --steps 3000 --eval-every 1000 --eval-episodes 10"
+    assert f"`{cmd}`" in text
+    assert "temperature 0.1; first conv 32" in text
+    assert "| train lift | 43.3 min | 3000 steps at 150.0 samples/s, base stage |" in text
+    assert (
+        "lift's success while it trained (10 episodes a point): 0.30 at 1000, 0.60 at 2000, 0.80 at 3000."
+        in text
+    )
+    assert "| lift, after its own stage | 0.82 [0.50, 0.90] n=50 |" in text
+    assert "| can, after its own stage | — |" in text
+    assert text.rstrip().endswith("- a note")
+
+
+def test_the_command_leaves_out_unset_options_and_a_curve_size_without_a_curve() -> None:
+    args = {
+        "width": "None",
+        "batch": "128",
+        "lr": "None",
+        "steps": "3000",
+        "eval_every": "None",
+        "eval_episodes": "10",
+    }
+    assert command(args) == "python benchmarks/vision_lift.py --batch 128 --steps 3000"
+
+
+def test_no_run_no_section(tmp_path: Path) -> None:
+    assert vision_section(tmp_path / "absent.json") == []
