@@ -346,19 +346,20 @@ class Harness:
         cpu = platform.processor() or platform.machine()
         units = self.state.data["units"]
         wall = sum(u.get("wall_s", 0) for u in units.values())
+        summary_path = self.results / ("paper_tables_quick.json" if self.a.quick else "paper_tables.json")
+        machine = f"{cpu}, {torch.get_num_threads()} torch threads, {platform.system()} {platform.release()}"
+        if self.a.render and summary_path.exists():  # nothing ran here: keep the machine the units ran on
+            machine = json.loads(summary_path.read_text()).get("meta", {}).get("machine", machine)
         meta = {
             "command": "python " + " ".join(shlex.quote(x) for x in sys.argv if x != "--render"),
-            "machine": f"{cpu}, {torch.get_num_threads()} torch threads, {platform.system()} {platform.release()}",
+            "machine": machine,
             "versions": f"python {platform.python_version()}, torch {torch.__version__}, robosuite 1.5.2, mujoco 3.3.7",
             "settings": f"{self.a.demos} demos attempted per task, {self.a.episodes} episodes per cell, "
             f"{self.steps} steps per stage, multitask {self.mt_steps} steps, eval seed {EVAL_SEED}",
             "wall": f"{wall / 60:.1f} min of recorded units ({len(units)} units)",
         }
         self.md.write_text(render.render(self.state, meta))
-        summary = {"meta": meta, "units": units}
-        (self.results / ("paper_tables_quick.json" if self.a.quick else "paper_tables.json")).write_text(
-            json.dumps(summary, indent=1)
-        )
+        summary_path.write_text(json.dumps({"meta": meta, "units": units}, indent=1))
 
 
 if __name__ == "__main__":
