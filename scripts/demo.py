@@ -207,6 +207,9 @@ class State:
         self.path.write_text(json.dumps(self.data, indent=1))
 
 
+DEMO_WORKERS = min(2, os.cpu_count() or 1)  # `sdp demos generate --workers`: the same file, sooner
+
+
 def make_demos(data_dir: Path, task: str, episodes: int) -> Path:
     path = data_dir / "demos" / f"{task}-{episodes}.hdf5"
     if path.exists():
@@ -215,6 +218,7 @@ def make_demos(data_dir: Path, task: str, episodes: int) -> Path:
     console.rule(f"[bold]scripted demonstrations: {task}")
     tmp = path.with_name(path.stem + ".part.hdf5")
     argv = [*sdp_argv(), "demos", "generate", "--task", task, "--episodes", str(episodes), "--out", str(tmp)]
+    argv += ["--workers", str(DEMO_WORKERS)]
     if subprocess.run(argv).returncode != 0:
         raise SystemExit(f"error: demo generation for {task} failed")
     tmp.replace(path)

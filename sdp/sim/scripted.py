@@ -21,8 +21,9 @@ Action facts (robosuite 1.5.2, BASIC controller): position delta ±1 is ±5 cm a
 from __future__ import annotations
 
 import abc
+import multiprocessing as mp
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -587,6 +588,7 @@ def collect_demos(
     max_steps: int | None = None,
     progress: Callable[[int, int, int], None] | None = None,
     cameras: Cameras | None = None,
+    workers: int = 1,
 ) -> tuple[DemoSet, CollectStats]:
     """Run the scripted demonstrator for `episodes` attempts and keep the successful ones.
 
@@ -599,57 +601,125 @@ def collect_demos(
     as the demonstrator acts (it acts on the state, not on them, so the demos are the same with or
     without). Each episode keeps its states and the model XML they belong to (`model_file`), so that
     frames can be rendered later from the states (sdp.sim.render_states).
-    """
-    from sdp.seeding import episode_seed
-    from sdp.sim.envs import make_env
 
+    `workers` > 1 rolls the episodes out in that many spawned processes, each with its own env. An
+    episode depends only on (seed, i), so the demos are the same as with one process, in the same
+    order.
+    """
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     if noise < 0:
         raise ValueError(f"noise must be >= 0, got {noise}")
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
     t0 = time.perf_counter()
-    env = make_env(task, seed, cameras=cameras)
-    policy = make_scripted_policy(task, env.layout(), jitter=jitter)
-    cap = int(max_steps or env.max_steps)
     stats = CollectStats()
     kept: list[Episode] = []
-    for i in range(episodes):
-        ep_seed = episode_seed(seed, i)
-        rng = np.random.default_rng(ep_seed)
-        obs = env.reset(ep_seed)
-        policy.reset(seed=ep_seed)
-        frames, actions, states, success = [], [], [], False
-        while len(actions) < cap and not success:
-            frames.append(obs)
-            states.append(env.get_state())
-            action = policy.act(obs)
-            executed = action.copy()
-            if noise > 0:
-                executed[:6] = np.clip(executed[:6] + rng.normal(0.0, noise, size=6), -1.0, 1.0)
-            obs, _, success = env.step(executed)
-            actions.append(action)
+    env_args: dict[str, Any] = {}
+    attempts = _attempts(task, episodes, seed, noise, jitter, max_steps, cameras, workers)
+    for i, (episode, args) in enumerate(attempts):
+        env_args = args  # the same in every process
         stats.attempted += 1
-        if success:
-            t = len(actions)
-            keys = [k for k in frames[0] if k != "object-state" and not is_image_key(k)]
-            rewards = np.zeros(t)
-            rewards[-1] = 1.0
-            kept.append(
-                Episode(
-                    obs={k: np.stack([f[k] for f in frames]).astype(np.float32).reshape(t, -1) for k in keys},
-                    images={k: np.stack([f[k] for f in frames]) for k in (cameras.keys if cameras else ())},
-                    model_file=env.model_xml(),
-                    actions=np.stack(actions).astype(np.float32),
-                    rewards=rewards,
-                    dones=rewards.astype(np.int64),
-                    states=np.stack(states),
-                    name=f"demo_{len(kept)}",
-                )
-            )
+        if episode is not None:
+            episode.name = f"demo_{len(kept)}"
+            kept.append(episode)
             stats.kept += 1
-            stats.steps.append(t)
+            stats.steps.append(len(episode.actions))
         if progress:
             progress(i + 1, episodes, stats.kept)
-    env.close()
     stats.wall_time = time.perf_counter() - t0
-    return DemoSet(episodes=kept, env_args=env.env_args), stats
+    return DemoSet(episodes=kept, env_args=env_args), stats
+
+
+_Attempt = tuple["Episode | None", dict[str, Any]]  # (the demo, or None if it failed; the env's args)
+
+
+def _attempts(
+    task: str,
+    episodes: int,
+    seed: int,
+    noise: float,
+    jitter: float,
+    max_steps: int | None,
+    cameras: Cameras | None,
+    workers: int,
+) -> Iterator[_Attempt]:
+    """Each episode's attempt, in episode order: here, or in `workers` spawned processes."""
+    job = (task, seed, noise, jitter, max_steps, cameras)
+    workers = min(workers, episodes)
+    if workers == 1:
+        _init_collector(*job)
+        try:
+            yield from map(_attempt, range(episodes))
+        finally:
+            _close_collector()
+        return
+    ctx = mp.get_context("spawn")  # a fresh interpreter: no sim or GL context inherited by fork
+    with ctx.Pool(workers, initializer=_init_collector, initargs=job) as pool:
+        yield from pool.imap(_attempt, range(episodes))
+
+
+_COLLECTOR: dict[str, Any] = {}  # this process's env, demonstrator and settings (_init_collector)
+
+
+def _init_collector(
+    task: str, seed: int, noise: float, jitter: float, max_steps: int | None, cameras: Cameras | None
+) -> None:
+    from sdp.sim.envs import make_env
+
+    env = make_env(task, seed, cameras=cameras)
+    _COLLECTOR.update(
+        env=env,
+        policy=make_scripted_policy(task, env.layout(), jitter=jitter),
+        seed=seed,
+        noise=noise,
+        cap=int(max_steps or env.max_steps),
+        cameras=cameras,
+    )
+
+
+def _close_collector() -> None:
+    env = _COLLECTOR.pop("env", None)
+    if env is not None:
+        env.close()
+
+
+def _attempt(i: int) -> _Attempt:
+    """Episode i with this process's env: the demo up to its first successful step, or None."""
+    from sdp.seeding import episode_seed
+
+    env, policy, noise, cameras = (_COLLECTOR[k] for k in ("env", "policy", "noise", "cameras"))
+    ep_seed = episode_seed(_COLLECTOR["seed"], i)
+    rng = np.random.default_rng(ep_seed)
+    obs = env.reset(ep_seed)
+    policy.reset(seed=ep_seed)
+    frames: list[dict[str, np.ndarray]] = []
+    actions: list[np.ndarray] = []
+    states: list[np.ndarray] = []
+    success = False
+    while len(actions) < _COLLECTOR["cap"] and not success:
+        frames.append(obs)
+        states.append(env.get_state())
+        action = policy.act(obs)
+        executed = action.copy()
+        if noise > 0:
+            executed[:6] = np.clip(executed[:6] + rng.normal(0.0, noise, size=6), -1.0, 1.0)
+        obs, _, success = env.step(executed)
+        actions.append(action)
+    if not success:
+        return None, env.env_args
+    t = len(actions)
+    keys = [k for k in frames[0] if k != "object-state" and not is_image_key(k)]
+    rewards = np.zeros(t)
+    rewards[-1] = 1.0
+    episode = Episode(
+        obs={k: np.stack([f[k] for f in frames]).astype(np.float32).reshape(t, -1) for k in keys},
+        images={k: np.stack([f[k] for f in frames]) for k in (cameras.keys if cameras else ())},
+        model_file=env.model_xml(),
+        actions=np.stack(actions).astype(np.float32),
+        rewards=rewards,
+        dones=rewards.astype(np.int64),
+        states=np.stack(states),
+        name=f"attempt_{i}",
+    )
+    return episode, env.env_args

@@ -70,6 +70,14 @@ def generate(
     image_size: int = typer.Option(
         84, "--image-size", min=1, help="Height and width of the camera frames, in pixels (with --cameras)."
     ),
+    workers: int = typer.Option(
+        1,
+        "--workers",
+        "-w",
+        min=1,
+        help="Processes rolling out episodes, each with its own env; the file is the same whatever the "
+        "number (an episode depends only on --seed and its index).",
+    ),
 ) -> None:
     """Run a scripted demonstrator and write the successful episodes as a robomimic HDF5 file.
 
@@ -78,6 +86,7 @@ def generate(
     also data/demo_i/obs/<camera>_image, uint8 (T, H, W, 3), upright as in robomimic. Example:
 
         sdp demos generate --task lift --episodes 100 --out lift.hdf5
+        sdp demos generate --task can --episodes 100 --workers 2 --out can.hdf5
         sdp demos generate --task lift --episodes 50 --cameras agentview,robot0_eye_in_hand --out lift_im84.hdf5
     """
     import logging
@@ -125,6 +134,7 @@ def generate(
                 max_steps=max_steps,
                 progress=progress,
                 cameras=cams,
+                workers=workers,
             )
         except ValueError as exc:  # e.g. a camera the env does not have
             raise typer.BadParameter(str(exc), param_hint="--cameras") from None

@@ -141,3 +141,26 @@ def test_bread_grasp_keeps_the_hand_off_bin_1s_walls():
     for y, expected in ((-0.25, 0.0), (-0.40, -np.pi / 2)):
         obs = {"Bread_pos": np.array([0.1, y, 0.84]), "Bread_quat": _box_quat(0.0)}
         assert abs(wrap(policy.grasp_yaw(obs) - expected, np.pi)) < 1e-9
+
+
+CAP = 45  # env steps: seed 3's first 6 lift attempts take 52, 50, 41, 41, 41, 49 uncapped
+
+
+def test_two_processes_collect_the_same_demos_in_the_same_order():
+    """workers=2 spawns two collectors; every episode depends only on (seed, i), so the demos, their
+    names, the failed attempts (the cap cuts some short) and the progress match one process's."""
+    kw = {"seed": 3, "noise": 0.05, "jitter": 0.5, "max_steps": CAP}
+    p1: list[tuple[int, int, int]] = []
+    p2: list[tuple[int, int, int]] = []
+    one, s1 = collect_demos("lift", 6, progress=lambda *a: p1.append(a), **kw)
+    two, s2 = collect_demos("lift", 6, workers=2, progress=lambda *a: p2.append(a), **kw)
+    assert 0 < s1.kept < s1.attempted == 6  # both kinds of attempt
+    assert p2 == p1 and p1[-1] == (6, 6, s1.kept)
+    assert (s2.attempted, s2.kept, s2.steps) == (s1.attempted, s1.kept, s1.steps)
+    assert two.env_args == one.env_args
+    assert [e.name for e in two.episodes] == [f"demo_{i}" for i in range(s1.kept)]
+    for a, b in zip(one.episodes, two.episodes, strict=True):
+        np.testing.assert_array_equal(a.actions, b.actions)
+        np.testing.assert_array_equal(a.states, b.states)
+        assert a.obs.keys() == b.obs.keys() and all(np.array_equal(a.obs[k], b.obs[k]) for k in a.obs)
+        assert a.model_file == b.model_file

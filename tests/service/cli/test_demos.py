@@ -26,6 +26,7 @@ def test_help_explains_every_option():
         "--jitter",
         "--max-steps",
         "--valid-fraction",
+        "--workers",
     ):
         assert option in out
     assert "lift, can, square, stack" in out
@@ -42,6 +43,19 @@ def test_generate_writes_a_valid_file(tmp_path):
     assert "kept 2/2 episodes" in text and "success rate 100.0%" in text and "wall time" in text
     demos = read_demos(out, obs_keys=["object", "robot0_eef_pos"], action_dim=7)
     assert len(demos.episodes) == 2 and demos.env_args["env_name"] == "Lift"
+
+
+def test_two_workers_write_the_same_demos(tmp_path):
+    files = {n: tmp_path / f"lift-w{n}.hdf5" for n in (1, 2)}
+    for n, out in files.items():
+        argv = ["demos", "generate", "--task", "lift", "--episodes", "2", "--seed", "1", "--out", str(out)]
+        res = runner.invoke(app, [*argv, "--workers", str(n)])
+        assert res.exit_code == 0, res.output
+    keys = ["object", "robot0_eef_pos"]
+    one, two = (read_demos(files[n], obs_keys=keys, action_dim=7) for n in (1, 2))
+    assert [e.name for e in two.episodes] == [e.name for e in one.episodes]
+    for a, b in zip(one.episodes, two.episodes, strict=True):
+        assert (a.actions == b.actions).all() and all((a.obs[k] == b.obs[k]).all() for k in keys)
 
 
 def test_unknown_task_is_a_usage_error(tmp_path):
