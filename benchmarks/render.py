@@ -36,6 +36,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from sdp.data.robomimic import read_demos, write_demos  # noqa: E402
+from sdp.machine import cpu_model  # noqa: E402
 from sdp.sim.cameras import ROBOSUITE_DEFAULTS, Cameras, RenderOptions  # noqa: E402
 from sdp.sim.envs import SimEnv, env_args, make_env  # noqa: E402
 from sdp.sim.render_states import render_states  # noqa: E402
@@ -51,13 +52,6 @@ SPEEDUPS = {  # RenderOptions field -> its value when the speed-up is on
     "shadows": False,
     "scene_lights": False,
 }
-
-
-def cpu_model() -> str:
-    for line in Path("/proc/cpuinfo").read_text(errors="replace").splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return platform.processor() or platform.machine()
 
 
 def configs() -> dict[str, RenderOptions]:

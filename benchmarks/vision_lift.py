@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -31,6 +32,7 @@ sys.path.insert(0, str(ROOT))
 from benchmarks.tables.service_run import Service, wait_job  # noqa: E402
 from sdp.config import VISION_TEMPERATURE, ModelConfig, TrainConfig  # noqa: E402
 from sdp.data.robomimic import write_demos  # noqa: E402
+from sdp.machine import cpu_model  # noqa: E402
 from sdp.sim.cameras import DEFAULT_CAMERAS, Cameras  # noqa: E402
 from sdp.sim.scripted import collect_demos  # noqa: E402
 
@@ -161,7 +163,10 @@ def main() -> None:
     report: dict[str, Any] = json.loads(out.read_text()) if out.exists() else {}
     # the spatial softmax temperature the service gives new camera tasks (TaskSpec.vision_temperature)
     report.update(
-        args={k: str(v) for k, v in vars(args).items()}, keys=KEYS, vision_temperature=VISION_TEMPERATURE
+        args={k: str(v) for k, v in vars(args).items()},
+        keys=KEYS,
+        vision_temperature=VISION_TEMPERATURE,
+        cpu=f"{cpu_model()} ({os.cpu_count()} cores)",
     )
 
     def save() -> None:  # the run's record and its copy in benchmarks/results, after every phase

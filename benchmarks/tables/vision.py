@@ -48,7 +48,8 @@ def vision_section(path: Path = RESULTS) -> list[str]:
         f"channels), batch {args.get('batch')}, peak lr {args.get('lr') if args.get('lr') not in (None, 'None') else '1e-3'}, "  # runs before --lr trained at 1e-3
         f"{args.get('steps')} steps per stage, {args.get('demos')} scripted demos",
         f"per task, rendered live with both cameras. Evaluations place episode i at episode_seed({args.get('eval_seed', 0)}, i).",
-        f"Command: `{command(args)}` (resumable by phase; data in `paper-work/vision_lift`).",
+        f"Command: `{command(args)}` (resumable by phase; data in `paper-work/vision_lift`)."
+        + (f" Host: {r['cpu']}." if r.get("cpu") else ""),
         "",
         "| Phase | Wall | Detail |",
         "|---|---|---|",

@@ -21,6 +21,7 @@ def test_the_section_gives_the_command_the_phases_and_the_curve(tmp_path: Path) 
     run = {
         "args": args,
         "vision_temperature": 0.1,
+        "cpu": "AMD EPYC (2 cores)",
         "render": {"lift": {"wall_s": 300.0, "demos": 100, "samples": 4488}},
         "lift": {
             "train": {
@@ -39,7 +40,9 @@ def test_the_section_gives_the_command_the_phases_and_the_curve(tmp_path: Path) 
     text = "\n".join(vision_section(path))
 
     cmd = "python benchmarks/vision_lift.py --width 32 --batch 128 --lr 0.003 --steps 3000 --eval-every 1000 --eval-episodes 10"
-    assert f"`{cmd}`" in text
+    assert (
+        f"`{cmd}` (resumable by phase; data in `paper-work/vision_lift`). Host: AMD EPYC (2 cores)." in text
+    )
     assert "temperature 0.1; first conv 32" in text
     assert "| train lift | 43.3 min | 3000 steps at 150.0 samples/s, base stage |" in text
     assert (
