@@ -17,6 +17,7 @@ def test_the_signature_names_cpu_isa_torch_and_blas() -> None:
 def test_same_platform_needs_every_field_and_a_known_signature() -> None:
     here = platform_signature()
     assert same_platform(here, dict(here))
-    assert not same_platform(here, {**here, "cpu_vendor": "AuthenticAMD"})
+    other_vendor = "GenuineIntel" if here["cpu_vendor"] == "AuthenticAMD" else "AuthenticAMD"
+    assert not same_platform(here, {**here, "cpu_vendor": other_vendor})
     assert not same_platform(here, {**here, "torch": "2.4.0"})
     assert not same_platform(None, here) and not same_platform(here, None)
