@@ -15,7 +15,12 @@ from service.models import Blob, Expert, RouterVersion, StageRecord
 from service.registry import GoldenMismatch, NotFound, Registry
 from tests.service.fixtures import StageBuilt, register_built
 
-OTHER_CPU = {**platform_signature(), "cpu_vendor": "AuthenticAMD", "blas": "openblas 0.3.21"}
+_HERE = platform_signature()
+OTHER_CPU = {  # another vendor and BLAS than this host's, whichever it has
+    **_HERE,
+    "cpu_vendor": "GenuineIntel" if _HERE["cpu_vendor"] == "AuthenticAMD" else "AuthenticAMD",
+    "blas": "mkl 2024.2-Product" if _HERE["blas"].startswith("openblas") else "openblas 0.3.21",
+}
 
 
 def counts(registry: Registry) -> tuple[int, ...]:
