@@ -42,17 +42,18 @@ from service.cli.remote import check_finished, console, follow_job
 # (task, learn mode): lift on an empty registry is a base stage
 STAGES = [("lift", "auto"), ("can", "continual"), ("bread", "transfer")]
 STAGE_KIND = {"auto": "base", "continual": "continual", "transfer": "transfer"}
-# Measured on a clean clone (2-core Xeon, 2026-12-15, session 7, lr 3e-3, transfer_lr 1e-2, FFN
-# adapters): lift 2000 / can 2000 / bread 2000 printed lift 100%, can 85% and bread (transfer) 80% of
-# 20 episodes on new placements (seed 100000), in about 47 min (12 of them .venv and demos) with the
-# CI suite running beside it for 16 min (training at 896-1,004 samples/s). Session 6 (lr 1e-3): lift
-# 100%, can 95%, bread 80%, on the demos' own placements, 66 min. With lift at 1000 steps (session 5,
-# lr 1e-3) can reached only 40% and bread 35%: the lift trunk is frozen for every
-# later stage, so it must be trained well. `--steps N` sets every stage.
+# Measured on a clean clone (2-core AMD EPYC, 2026-12-18, session 8), lift 1000 / can 1500 / bread
+# 1000: lift 100%, can 95%, bread (transfer) 75% of 20 episodes on new placements (seed 100000);
+# training ran at 300-440 samples/s beside other work, so that run took about 70 min (17 of them demos, one process per task then; the CI suite beside it for 40). Session 7
+# (2-core Xeon, lift 2000 / can 2000 / bread 2000): lift 100%, can 85%, bread 80% in about 47 min
+# (12 of them .venv and demos) beside the CI suite, at 896-1,004 samples/s. At lr 3e-3 lift reaches
+# 90-100% by step 500, and can 90% by step 750, so the shorter stages lose nothing measured.
+# With lift at 1000 steps at lr 1e-3 (session 5) can reached only 40% and bread 35%: the lift trunk is
+# frozen for every later stage, so it must be trained well. `--steps N` sets every stage.
 # Every stage records its success curve at 3 points (step 0, half-way, the end; `curve_episodes` each).
 FULL = {
     "demos": 100,
-    "steps": {"lift": 2000, "can": 2000, "bread": 2000},
+    "steps": {"lift": 1000, "can": 1500, "bread": 1000},
     "episodes": 20,
     "max_steps": None,
     "curve_episodes": 10,
@@ -89,7 +90,7 @@ def parse_args() -> argparse.Namespace:
     p.add_argument(
         "--steps",
         type=int,
-        help="Training steps of every stage (default: 2000 each; quick: 20).",
+        help="Training steps of every stage (default: lift 1000, can 1500, bread 1000; quick: 20).",
     )
     p.add_argument("--episodes", type=int, help="Evaluation episodes per task (default: 20; quick: 2).")
     return p.parse_args()
