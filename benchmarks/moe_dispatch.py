@@ -7,8 +7,8 @@ Compares, in one run with interleaved rounds (this machine is shared and noisy),
 - a dense model with the same active parameters (TCD, FFN width = top_k * expert_hidden);
 - what each change of the fast path bought (issue 17), on sdp-8, sdp-64 and dense: `torch` is the
   path before it (torch ops only, the memory recomputed every DDIM step), then the native MoE
-  dispatch, native linear rows, the memory and cross-attention keys/values once per chunk, and
-  native attention (= the default);
+  dispatch, native linear rows, the memory and cross-attention keys/values once per chunk, native
+  attention, and the whole denoising step in one native call (sdp.kernels.step; = the default);
 - the FLOP bound (the chunk's FLOPs at this machine's fp32 matmul peak, measured now) and a
   memory bound (the weight bytes a chunk must read, from the routing it really did, at this
   machine's single-core read bandwidth for a buffer larger than L2, measured now).
@@ -164,6 +164,7 @@ ABLATION = [
     ("+linear kernel", {"moe", "linear"}, False),
     ("+memory once", {"moe", "linear"}, True),
     ("+attention kernel", {"moe", "linear", "attention"}, True),
+    ("+fused step", {"moe", "linear", "attention", "step"}, True),
 ]
 
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from sdp import kernels
 from sdp.config import ModelConfig, TaskSpec
 from sdp.denoiser import Denoiser
 from sdp.moe import RoutingRecord
@@ -25,6 +26,24 @@ class DenseFFN(nn.Module):
     def __init__(self, d: int, hidden: int):
         super().__init__()
         self.fc1, self.fc2 = Linear(d, hidden), Linear(hidden, d)
+        self._packed: tuple[tuple, kernels.ExpertTable] | None = None
+
+    def native_ffn(
+        self, task: str, table: kernels.ExpertTable | None = None
+    ) -> tuple[None, kernels.ExpertTable] | None:
+        """For the fused denoising step (sdp.kernels.step): no router, and the FFN as one expert
+        (gate 1), packed once until a weight changes; None without the native kernels."""
+        if not kernels.available("step"):
+            return None
+        params = (self.fc1.weight, self.fc1.bias, self.fc2.weight, self.fc2.bias)
+        key = tuple((id(p), p._version) for p in params)
+        if self._packed is None or self._packed[0] != key:
+            packed = kernels.pack_experts(*(p[None] for p in params))
+            self._packed = (
+                key,
+                kernels.ExpertTable.of([packed], self.fc1.in_features, self.fc1.out_features),
+            )
+        return None, self._packed[1]
 
     def forward(
         self, x: Tensor, task: str, aux: list | None = None, record: RoutingRecord | None = None

@@ -14,9 +14,11 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
+from sdp import kernels
 from sdp.config import ModelConfig, TaskSpec
 from sdp.kernels import ExpertTable
-from sdp.moe import MoELayer, RoutingRecord
+from sdp.kernels.step import BlockWeights, DenoiseStep
+from sdp.moe import COUNTER, MoELayer, RoutingRecord
 from sdp.nn import Attention, Linear, Mish, SinusoidalPosEmb
 from sdp.vision import CameraEncoder, TaskVision
 
@@ -185,6 +187,7 @@ class Condition:
     moe_tables: list[ExpertTable | None]  # per layer: the MoE's candidates for the native kernel
     record: RoutingRecord | None = None
     adapters: nn.ModuleList | None = None  # the task's FFN adapters, one per layer, or None
+    native: DenoiseStep | None = None  # the whole step in one native call, where it builds
 
 
 def additive(mask: Tensor) -> Tensor:
@@ -296,7 +299,7 @@ class Denoiser(nn.Module):
             kv.append([torch.cat([kv_t[i].expand(B, 1, -1), kv_f], dim=1) for i in range(len(timesteps))])
         mem_kv = [list(per_step) for per_step in zip(*kv)]  # [step][layer] (B, S, 2d)
         tables = [b.moe.inference_table(task) if isinstance(b.moe, MoELayer) else None for b in self.blocks]
-        return Condition(
+        cond = Condition(
             task,
             mem_kv,
             additive(self.self_mask),
@@ -306,10 +309,60 @@ class Denoiser(nn.Module):
             record,
             self.task_adapters(task),
         )
+        if fixed.device.type == "cpu" and fixed.dtype == torch.float32:
+            cond.native = self.native_step(cond)
+        return cond
+
+    def native_step(self, cond: Condition) -> DenoiseStep | None:
+        """`step` for this chunk as one native call per step (sdp.kernels.step), or None where the
+        kernels do not build or a block's FFN has no native form."""
+        ffns = [
+            getattr(b.moe, "native_ffn", lambda task, table: None)(cond.task, table)
+            for b, table in zip(self.blocks, cond.moe_tables)
+        ]
+        if not kernels.available("step") or any(f is None for f in ffns):
+            return None
+        pk = lambda m: kernels.packed_linear(m.weight, m.bias)  # noqa: E731
+        norms, adapters = cond.norms, cond.adapters
+        blocks = []
+        for n, (b, (router, table)) in enumerate(zip(self.blocks, ffns)):  # type: ignore[misc]
+            ad = None if adapters is None else (pk(adapters[n][0]), pk(adapters[n][2]))
+            ln = tuple((m.weight, m.bias) for m in (b.ln1, b.ln2, b.ln3))
+            attn = (pk(b.self_attn.q), pk(b.self_attn.kv), pk(b.self_attn.out))
+            blk = None if norms is None else norms[3 * n : 3 * n + 3]
+            blocks.append(
+                BlockWeights(ln, blk, attn, (pk(b.cross_attn.q), pk(b.cross_attn.out)), router, table, ad)  # type: ignore[arg-type]
+            )
+        proj = self.obs_encoders[cond.task].action
+        return DenoiseStep(
+            blocks,
+            pk(self.input_emb if proj is None else proj.input),
+            self.pos_emb,
+            cond.self_bias,
+            cond.mem_bias,
+            (self.ln_f.weight, self.ln_f.bias),
+            None if norms is None else norms[-1],
+            pk(self.head if proj is None else proj.output),
+            self.cfg.n_head,
+            self.cfg.top_k,
+            self.cfg.renormalize_gates,
+            self.ln_f.eps,
+        )
 
     def step(self, sample: Tensor, i: int, cond: Condition) -> Tensor:
         """Inference: the predicted noise (B, H, Da) for sample (B, H, Da) at the chunk's i-th step;
         the same function as `forward` at that step's timestep."""
+        if cond.native is not None:
+            eps, routing = cond.native(sample, cond.mem_kv[i], cond.record is not None)
+            N, K = sample.shape[0] * sample.shape[1], self.cfg.top_k
+            for probs, idx in routing:
+                cond.record.probs.append(probs)  # type: ignore[union-attr]
+                cond.record.choices.append(idx)  # type: ignore[union-attr]
+            routed = sum(cond.native.routed)
+            COUNTER.tokens += N * routed
+            COUNTER.routed_rows += N * K * routed
+            COUNTER.computed_rows += N * K * routed
+            return eps
         x = self.action_in(sample, cond.task) + self.pos_emb  # (B, H, d)
         norms, adapters = cond.norms, cond.adapters
         for n, block in enumerate(self.blocks):

@@ -260,6 +260,15 @@ class MoELayer(nn.Module):
         the banks, so a chunk's steps check once: sdp.denoiser.Condition); None without the kernel."""
         return self._table(task) if kernels.available("moe") else None
 
+    def native_ffn(
+        self, task: str, table: kernels.ExpertTable | None
+    ) -> tuple[kernels.PackedLinear, kernels.ExpertTable] | None:
+        """The router and candidate experts of `task` for the fused denoising step
+        (sdp.kernels.step), `table` from `inference_table` this chunk; None without the kernels."""
+        if table is None or not kernels.available("step"):
+            return None
+        return kernels.packed_linear(self.routers[task].weight, None), table
+
     def infer(
         self,
         xf: Tensor,

@@ -4,6 +4,9 @@
   number of distinct experts its rows go to; `moe_rows` is its expert part (sdp/moe.py).
 - `attention_block`: an attention sublayer (projections, attention, output) in one call;
   `attention` and `linear_rows` (x @ W + b) are its parts, and `linear_rows` serves sdp.nn.Linear.
+- `step.DenoiseStep`: a whole denoising step (every decoder block and the head) in one call, built once
+  per chunk by sdp.denoiser.Denoiser.condition: the per-op Python and dispatch overhead between the
+  kernels above was half of a batch-1 chunk (issue 17).
 
 Each computes every row on its own with a fixed sequence of operations, so a row's result never
 depends on the other rows of the batch: the exactness that micro-batched serving promises holds by
@@ -40,10 +43,17 @@ from torch import Tensor
 
 SOURCE = Path(__file__).with_name("rows.c")
 FLAGS = ["-O3", "-march=native", "-ffp-contract=fast", "-std=gnu11", "-fPIC", "-shared"]
-VERSION = "v1"  # bump when rows.c changes its arithmetic
+VERSION = "v2"  # bump when rows.c changes its arithmetic (v2: the fused step's LayerNorm and Mish)
 # native calls made, by kernel, for tests that count dispatches
-CALLS = {"moe_rows": 0, "moe_layer": 0, "linear_rows": 0, "attention": 0, "attention_block": 0}
-KINDS = ("moe", "linear", "attention")
+CALLS = {
+    "moe_rows": 0,
+    "moe_layer": 0,
+    "linear_rows": 0,
+    "attention": 0,
+    "attention_block": 0,
+    "denoise_step": 0,
+}
+KINDS = ("moe", "linear", "attention", "step")
 
 
 def _enabled_from_env() -> set[str]:
@@ -117,12 +127,16 @@ def _lib() -> ctypes.CDLL | None:
         [ctypes.c_void_p] * 3 + [ctypes.c_int64] + [ctypes.c_void_p] * 7 + [ctypes.c_int64] * 3 + [ctypes.c_int]
         + [ctypes.c_int64] * 4
     )  # fmt: skip
+    lib.sdp_denoise_step.restype = ctypes.c_int  # its argtypes: sdp/kernels/step.py
     return lib
 
 
 def available(kind: str = "moe") -> bool:
-    """Whether `kind` of layer ("moe", "linear", "attention") runs its native kernel: the library is
-    built and loaded (the first call builds it) and the kind is enabled."""
+    """Whether `kind` of layer ("moe", "linear", "attention", "step": the whole denoising step, which
+    needs the other three too) runs its native kernel: the library is built and loaded (the first
+    call builds it) and the kind is enabled."""
+    if kind == "step" and not {"moe", "linear", "attention"} <= ENABLED:
+        return False
     return kind in ENABLED and _lib() is not None
 
 

@@ -27,9 +27,18 @@
 #endif
 typedef float vf __attribute__((vector_size(LANES * 4), aligned(4))); /* unaligned loads ok */
 
+#ifndef TR
+#if defined(__AVX512F__)
 #define TR 4 /* rows per tile */
+#else
+#define TR 3 /* AVX2 has 16 vector registers: 3 x 4 accumulators (4 x 4 spilled: 15-20% slower) */
+#endif
+#endif
+#ifndef NV
 #define NV 4 /* vectors per output block: TR * NV accumulators stay in registers */
+#endif
 #define JB (NV * LANES)
+_Static_assert(TR >= 1 && TR <= 4, "tile_linear specialises tile heights 1 to 4");
 
 static inline vf vload(const float *p) { return *(const vf *)p; }
 static inline void vstore(float *p, vf v) { *(vf *)p = v; }
@@ -313,5 +322,132 @@ int sdp_moe_layer(const float *x, const float *wr, const float *br, int64_t nbr,
     }
     int rc = sdp_moe_rows(x, idx, gate, w1, b1, w2, b2, y, N, K, C, d, h, nb1, nb2);
     free(gate);
+    return rc;
+}
+
+/* ---- a whole denoising step in one call ---------------------------------------------------------
+
+   sdp_denoise_step runs one step of sdp.denoiser.Denoiser.step: the action tokens in, every decoder
+   block (LayerNorms, the task's norm adapters, self and cross attention, the MoE layer or a dense
+   FFN, the task's FFN adapter) and the head, with the operations in the order the torch path uses.
+   The cross-attention keys and values of the step come in precomputed (Denoiser.condition). Every
+   stage is one of the row kernels above or a per-row loop, so each row is still on its own. */
+
+typedef struct {
+    const float *w, *b; /* packed as for sdp_linear_rows; w NULL: absent */
+    int64_t nb, n_in, n_out;
+} sdp_lin;
+
+typedef struct {
+    const float *ln_w[3], *ln_b[3]; /* ln1, ln2, ln3 (d) */
+    const float *norms;             /* the task's norm adapters of this block, (3, 2, d), or NULL */
+    sdp_lin self_q, self_kv, self_o, cross_q, cross_o;
+    const float *mem_kv; /* (B, S, 2d): this step's cross-attention keys and values */
+    int64_t S;
+    sdp_lin router; /* w NULL: a dense FFN, the single expert 0 with gate 1 */
+    const float *const *w1, *const *b1, *const *w2, *const *b2;
+    int64_t C, h, nb1, nb2; /* candidates, the experts' hidden width, their column blocks */
+    sdp_lin ad1, ad2; /* the task's FFN adapter d -> r -> d (Mish between); ad1.w NULL: none */
+    float *probs;     /* (B*T, C) router probabilities out, or NULL */
+    int64_t *idx;     /* (B*T, K) chosen candidates out, or NULL */
+} sdp_block;
+
+typedef struct {
+    int64_t B, T, d, n_head, top_k, n_layer, renorm;
+    float ln_eps;
+    const float *sample; /* (B, T, Da) */
+    sdp_lin in;          /* Da -> d */
+    const float *pos_emb; /* (T, d) */
+    const float *self_mask, *mem_mask; /* (T, T), (T, S) additive */
+    const float *lnf_w, *lnf_b, *norms_f; /* final LayerNorm, its adapter (2, d) or NULL */
+    sdp_lin head;                         /* d -> Da */
+    float *eps;                           /* out (B, T, Da) */
+} sdp_step;
+
+/* y[m] = LN(x[m]) * w + b, then (norms) * (1 + scale) + shift: torch's layer_norm then addcmul. */
+static void layer_norm_rows(const float *x, const float *w, const float *b, const float *norms, float eps,
+                            float *y, int64_t M, int64_t d) {
+    for (int64_t m = 0; m < M; m++) {
+        const float *xm = x + m * d;
+        float *ym = y + m * d;
+        double mean = 0.0, var = 0.0;
+        for (int64_t j = 0; j < d; j++) mean += xm[j];
+        mean /= (double)d;
+        for (int64_t j = 0; j < d; j++) var += ((double)xm[j] - mean) * ((double)xm[j] - mean);
+        var /= (double)d;
+        float mu = (float)mean, rstd = (float)(1.0 / sqrt(var + (double)eps));
+        for (int64_t j = 0; j < d; j++) ym[j] = (xm[j] - mu) * rstd * w[j] + b[j];
+        if (norms)
+            for (int64_t j = 0; j < d; j++) ym[j] = norms[d + j] + ym[j] * (1.0f + norms[j]);
+    }
+}
+
+static inline float mishf(float v) { return v > 20.0f ? v : v * tanhf(log1pf(expf(v))); }
+
+static int lin(const float *x, const sdp_lin *l, float *y, int64_t M) {
+    return sdp_linear_rows(x, l->w, l->b, y, M, l->n_in, l->n_out, l->nb);
+}
+
+int sdp_denoise_step(const sdp_step *s, const sdp_block *blocks) {
+    int64_t M = s->B * s->T, d = s->d, dh = d / s->n_head, K = s->top_k;
+    int64_t C_max = 1, r_max = 1;
+    for (int64_t n = 0; n < s->n_layer; n++) {
+        C_max = blocks[n].C > C_max ? blocks[n].C : C_max;
+        r_max = blocks[n].ad1.w && blocks[n].ad1.n_out > r_max ? blocks[n].ad1.n_out : r_max;
+    }
+    float *x = malloc((size_t)M * d * sizeof *x), *h = malloc((size_t)M * d * sizeof *h);
+    float *t = malloc((size_t)M * d * sizeof *t), *a = malloc((size_t)M * d * sizeof *a);
+    float *ar = malloc((size_t)M * r_max * sizeof *ar);
+    float *probs = malloc((size_t)M * C_max * sizeof *probs);
+    int64_t *idx = malloc((size_t)M * K * sizeof *idx);
+    float *gate = malloc((size_t)M * K * sizeof *gate);
+    int rc = -1;
+    if (!x || !h || !t || !a || !ar || !probs || !idx || !gate) goto done;
+    if (lin(s->sample, &s->in, x, M)) goto done;
+    for (int64_t m = 0; m < M; m++)
+        for (int64_t j = 0; j < d; j++) x[m * d + j] += s->pos_emb[(m % s->T) * d + j];
+    for (int64_t n = 0; n < s->n_layer; n++) {
+        const sdp_block *bk = blocks + n;
+        const float *nm = bk->norms;
+        /* x = x + self_attn(adapt(ln1(x))) */
+        layer_norm_rows(x, bk->ln_w[0], bk->ln_b[0], nm, s->ln_eps, h, M, d);
+        if (sdp_attention_block(h, NULL, s->self_mask, bk->self_q.w, bk->self_q.b, bk->self_kv.w, bk->self_kv.b,
+                                bk->self_o.w, bk->self_o.b, t, s->B, s->T, s->T, s->n_head, dh, bk->self_q.nb,
+                                bk->self_kv.nb, bk->self_o.nb))
+            goto done;
+        for (int64_t i = 0; i < M * d; i++) x[i] += t[i];
+        /* x = x + cross_attn(adapt(ln2(x)), mem_kv) */
+        layer_norm_rows(x, bk->ln_w[1], bk->ln_b[1], nm ? nm + 2 * d : NULL, s->ln_eps, h, M, d);
+        if (sdp_attention_block(h, bk->mem_kv, s->mem_mask, bk->cross_q.w, bk->cross_q.b, NULL, NULL, bk->cross_o.w,
+                                bk->cross_o.b, t, s->B, s->T, bk->S, s->n_head, dh, bk->cross_q.nb, 0,
+                                bk->cross_o.nb))
+            goto done;
+        for (int64_t i = 0; i < M * d; i++) x[i] += t[i];
+        /* x = x + moe(h) [+ adapter(h)], h = adapt(ln3(x)) */
+        layer_norm_rows(x, bk->ln_w[2], bk->ln_b[2], nm ? nm + 4 * d : NULL, s->ln_eps, h, M, d);
+        if (bk->router.w) {
+            if (sdp_moe_layer(h, bk->router.w, bk->router.b, bk->router.nb, bk->w1, bk->b1, bk->w2, bk->b2, t,
+                              bk->probs ? bk->probs : probs, bk->idx ? bk->idx : idx, M, bk->C, K, (int)s->renorm, d,
+                              bk->h, bk->nb1, bk->nb2))
+                goto done;
+        } else { /* dense FFN: expert 0, gate 1 */
+            for (int64_t m = 0; m < M; m++) idx[m] = 0, gate[m] = 1.0f;
+            if (sdp_moe_rows(h, idx, gate, bk->w1, bk->b1, bk->w2, bk->b2, t, M, 1, 1, d, bk->h, bk->nb1, bk->nb2))
+                goto done;
+        }
+        if (bk->ad1.w) {
+            int64_t r = bk->ad1.n_out;
+            if (lin(h, &bk->ad1, ar, M)) goto done;
+            for (int64_t i = 0; i < M * r; i++) ar[i] = mishf(ar[i]);
+            if (lin(ar, &bk->ad2, a, M)) goto done;
+            for (int64_t i = 0; i < M * d; i++) x[i] += t[i] + a[i];
+        } else {
+            for (int64_t i = 0; i < M * d; i++) x[i] += t[i];
+        }
+    }
+    layer_norm_rows(x, s->lnf_w, s->lnf_b, s->norms_f, s->ln_eps, h, M, d);
+    rc = lin(h, &s->head, s->eps, M);
+done:
+    free(x), free(h), free(t), free(a), free(ar), free(probs), free(idx), free(gate);
     return rc;
 }

@@ -11,8 +11,11 @@ import torch.nn.functional as F
 from torch.profiler import ProfilerActivity, profile
 
 from sdp import kernels
-from sdp.config import ModelConfig
+from sdp.baselines import TCDPolicy
+from sdp.config import ModelConfig, TrainConfig
+from sdp.data.synthetic import synthetic_demos
 from sdp.moe import MoELayer, RoutingRecord
+from sdp.pipeline import run_stage
 from sdp.policy import SparseDiffusionPolicy
 from sdp.stages import Stage, add_task
 from tests.needs import missing_service
@@ -153,8 +156,9 @@ def test_predict_action_makes_the_same_calls_for_the_newest_task_of_a_grown_pool
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     """The newest of 6 tasks routes over 6 banks (28 experts per layer), the first over 1 bank (8):
-    predict_action runs the same torch ops and native calls for both (the MoE's candidates are
-    checked against the weights once per chunk, not once per step and layer)."""
+    predict_action runs the same torch ops and native calls for both, one fused call per DDIM step
+    (the MoE's candidates are checked against the weights once per chunk, not once per step and
+    layer); with the fused step off, one MoE call per layer and step."""
     torch.manual_seed(0)
     cfg = ModelConfig(n_layer=2)
     pol = SparseDiffusionPolicy(cfg)
@@ -169,9 +173,68 @@ def test_predict_action_makes_the_same_calls_for_the_newest_task_of_a_grown_pool
     o = {k: torch.randn(1, cfg.n_obs_steps, d) for k, d in pol.tasks["t0"].obs_dims.items()}
     first = profiled(lambda: pol.predict_action(o, "t0", generator=torch.Generator().manual_seed(0)))
     newest = profiled(lambda: pol.predict_action(o, "t5", generator=torch.Generator().manual_seed(0)))
+    assert first == newest and first[1]["denoise_step"] == cfg.num_inference_steps, (first, newest)
+    assert "moe_layer" not in first[1] and "attention_block" not in first[1]  # inside the fused step
+    monkeypatch.setattr(kernels, "ENABLED", set(kernels.KINDS) - {"step"})
+    first = profiled(lambda: pol.predict_action(o, "t0", generator=torch.Generator().manual_seed(0)))
+    newest = profiled(lambda: pol.predict_action(o, "t5", generator=torch.Generator().manual_seed(0)))
     assert first == newest and first[1]["moe_layer"] == cfg.n_layer * cfg.num_inference_steps, (first, newest)
+    monkeypatch.setattr(kernels, "ENABLED", set(kernels.KINDS))
     checks = []
     table = MoELayer._table
     monkeypatch.setattr(MoELayer, "_table", lambda self, task: checks.append(task) or table(self, task))
     pol.predict_action(o, "t5")
     assert checks == ["t5"] * cfg.n_layer  # once per layer and chunk, whatever the number of banks
+
+
+def _trained(policy: SparseDiffusionPolicy, transfer: bool = False) -> SparseDiffusionPolicy:
+    """`policy` with task a (base, 3 steps) and, with `transfer`, task b by transfer: its norm
+    adapters, FFN adapters and MLP encoder moved off their zero start so that they matter."""
+    cfg = TrainConfig(steps=3, batch_size=16, val_fraction=0.0, val_every=0)
+    run_stage(policy, "base", {"a": synthetic_demos(0, 8, 30)}, cfg)
+    if transfer:
+        run_stage(policy, "transfer", {"b": synthetic_demos(1, 8, 30)}, cfg)
+        with torch.no_grad():
+            for p in policy.denoiser.obs_encoders["b"].parameters():
+                p.add_(torch.randn_like(p) * 0.05)
+    return policy
+
+
+@pytest.mark.parametrize(
+    ("kind", "task"), [("sdp", "a"), ("sdp-transfer", "b"), ("dense", "a")], ids=["sdp", "transfer", "dense"]
+)
+def test_fused_step_equals_the_per_layer_path(kind: str, task: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """One native call per DDIM step (sdp.kernels.step) computes what the per-layer kernels compute:
+    the SDP model, a transfer task (norm adapters, FFN adapters, MLP encoder) and the dense model."""
+    torch.manual_seed(0)
+    pol = _trained(
+        TCDPolicy(ModelConfig()) if kind == "dense" else SparseDiffusionPolicy(ModelConfig()),
+        kind == "sdp-transfer",
+    )
+    obs = {k: torch.randn(7, pol.cfg.n_obs_steps, d) for k, d in pol.tasks[task].obs_dims.items()}
+    before = kernels.CALLS["denoise_step"]
+    fused = pol.predict_action(obs, task, generator=torch.Generator().manual_seed(3))
+    assert kernels.CALLS["denoise_step"] - before == pol.cfg.num_inference_steps
+    monkeypatch.setattr(kernels, "ENABLED", set(kernels.KINDS) - {"step"})
+    per_layer = pol.predict_action(obs, task, generator=torch.Generator().manual_seed(3))
+    assert kernels.CALLS["denoise_step"] - before == pol.cfg.num_inference_steps  # not called again
+    torch.testing.assert_close(fused, per_layer, atol=1e-5, rtol=1e-5)
+    assert not torch.equal(fused, pol.predict_action(obs, task, generator=torch.Generator().manual_seed(4)))
+
+
+def test_fused_step_records_the_routing_of_every_step_and_layer(monkeypatch: pytest.MonkeyPatch) -> None:
+    torch.manual_seed(0)
+    pol = _trained(SparseDiffusionPolicy(ModelConfig()))
+    obs = {k: torch.randn(3, pol.cfg.n_obs_steps, d) for k, d in pol.tasks["a"].obs_dims.items()}
+    records = []
+    for enabled in (set(kernels.KINDS), set(kernels.KINDS) - {"step"}):
+        monkeypatch.setattr(kernels, "ENABLED", enabled)
+        rec = RoutingRecord()
+        pol.predict_action(obs, "a", generator=torch.Generator().manual_seed(0), record=rec)
+        records.append(rec)
+    fused, per_layer = records
+    assert len(fused.choices) == pol.cfg.n_layer * pol.cfg.num_inference_steps == len(per_layer.choices)
+    for a, b in zip(fused.choices, per_layer.choices):
+        assert a.shape == (3 * pol.cfg.horizon, pol.cfg.top_k) and torch.equal(a, b)
+    for a, b in zip(fused.probs, per_layer.probs):
+        torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-5)
