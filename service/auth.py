@@ -36,14 +36,14 @@ def _check(settings: Settings, creds: HTTPAuthorizationCredentials | None) -> No
         raise ApiError(403, "the API token is not valid", "Authorization")
 
 
-def require_token(
+async def require_token(
     request: Request, creds: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]
 ) -> None:
     """Dependency of every mutating endpoint."""
     _check(request.app.state.settings, creds)
 
 
-def require_act_token(
+async def require_act_token(
     request: Request, creds: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]
 ) -> None:
     """Dependency of /act: a token only when SDP_PROTECT_ACT=1."""
@@ -52,7 +52,7 @@ def require_act_token(
         _check(settings, creds)
 
 
-def require_read_token(
+async def require_read_token(
     request: Request, creds: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]
 ) -> None:
     """Dependency of the routers that read the registry: a token only when SDP_PROTECT_READS=1."""

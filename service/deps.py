@@ -1,5 +1,9 @@
 """Shared FastAPI dependencies, as `Annotated` aliases. The objects live on `app.state` (made by the
-app factory's lifespan), so nothing here touches settings or engines at import time."""
+app factory's lifespan), so nothing here touches settings or engines at import time.
+
+The lookups are `async def`: FastAPI runs a plain `def` dependency in its thread pool, one thread hop
+per dependency per request, which on /act cost more than the lookups themselves. `get_session`
+stays a plain generator: it opens a database session, which may block."""
 
 from __future__ import annotations
 
@@ -17,11 +21,11 @@ from service.serving import PolicyServer
 from service.settings import Settings
 
 
-def get_settings(request: Request) -> Settings:
+async def get_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def get_registry(request: Request) -> Registry:
+async def get_registry(request: Request) -> Registry:
     return request.app.state.registry
 
 
@@ -30,15 +34,15 @@ def get_session(request: Request) -> Iterator[Session]:
         yield session
 
 
-def get_server(request: Request) -> PolicyServer:
+async def get_server(request: Request) -> PolicyServer:
     return request.app.state.server
 
 
-def get_queue(request: Request) -> JobQueue:
+async def get_queue(request: Request) -> JobQueue:
     return request.app.state.queue
 
 
-def get_metrics(request: Request) -> Metrics:
+async def get_metrics(request: Request) -> Metrics:
     return request.app.state.metrics
 
 
