@@ -6,6 +6,7 @@ Settings compared, interleaved in rounds so that machine noise hits them alike:
 - SDP vs the dense TCD model with the same active parameters.
 The CPU model, torch's capability and whether the CPU has AMX bf16 tiles are recorded with the
 result, and the last line gives best SDP / best dense samples/s, each on its fastest setting.
+sdp.train.train runs the math backend on CPU (`attention_backend`), as this table chose.
 
     python benchmarks/train_throughput.py [--rounds 4] [--steps 6] [--threads 2]
 """

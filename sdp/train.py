@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 
 import torch
 from torch import nn
+from torch.nn.attention import SDPBackend, sdpa_kernel
 
 from sdp.config import TrainConfig
 from sdp.data.dataset import WindowDataset
@@ -62,6 +63,14 @@ def autocast_context(device: torch.device, enabled: bool) -> AbstractContextMana
     if device.type == "cpu" and torch.backends.cpu.get_cpu_capability() not in ("AVX512", "AMX"):
         return nullcontext()
     return torch.autocast(device.type, dtype=torch.bfloat16)
+
+
+def attention_backend(device: torch.device) -> AbstractContextManager:
+    """SDPA's math backend on CPU: the default (flash) kernel works per (batch, head) block, which
+    for the policy's short sequences (10 action tokens, 3 memory tokens) is mostly overhead. On a
+    2-core AMD EPYC (AVX2) a training step ran 1.41x faster with math (benchmarks/train_throughput.py,
+    fp32, 2 threads). CUDA keeps its default kernels."""
+    return sdpa_kernel(SDPBackend.MATH) if device.type == "cpu" else nullcontext()
 
 
 def param_groups(params: list[tuple[str, nn.Parameter]], weight_decay: float) -> list[dict]:
@@ -210,10 +219,11 @@ def train(
             raise Cancelled(f"cancelled at step {step} of {steps}")
         task = tasks[step % len(tasks)]
         batch = _to_device(datasets[task].sample(cfg.batch_size, gen), device)
-        with autocast_context(device, cfg.bf16):
-            loss, parts = policy.compute_loss(batch, task, generator=noise_gen, with_mi=with_mi)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
+        with attention_backend(device):
+            with autocast_context(device, cfg.bf16):
+                loss, parts = policy.compute_loss(batch, task, generator=noise_gen, with_mi=with_mi)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
         if cfg.grad_clip > 0:
             nn.utils.clip_grad_norm_(params, cfg.grad_clip)
         opt.step()
@@ -268,5 +278,6 @@ def validation_loss(policy: SparseDiffusionPolicy, ds: WindowDataset, seed: int,
     idx = torch.randperm(len(ds), generator=gen)[:n]
     batch = _to_device(ds.get(idx), device)
     gen_noise = torch.Generator(device=device).manual_seed(seed)
-    loss, _ = policy.compute_loss(batch, ds.spec.name, generator=gen_noise, with_mi=False)
+    with attention_backend(device):
+        loss, _ = policy.compute_loss(batch, ds.spec.name, generator=gen_noise, with_mi=False)
     return float(loss)
