@@ -219,6 +219,9 @@ class Denoiser(nn.Module):
         self.drop = nn.Dropout(cfg.p_drop)
         # per task: the observation encoder
         self.obs_encoders = nn.ModuleDict()
+        # inference caches (not state): time tokens' keys and values, fused steps per task
+        self._time_kv: dict[tuple[int, ...], tuple[tuple, list[Tensor]]] = {}
+        self._native: dict[str, tuple[tuple, list[tuple[Tensor, int, int]], DenoiseStep]] = {}
         # vision_shared: one camera encoder for every task, part of the trunk (sdp/vision.py)
         self.vision = CameraEncoder(cfg) if cfg.vision_shared else None
         # attention masks (True = may attend); not parameters, not saved
@@ -285,19 +288,18 @@ class Denoiser(nn.Module):
         the step only, not on the request) once per chunk for all steps.
         """
         fixed = self.fixed_tokens(obs, task, images)  # (B, S-1, d)
-        B = fixed.shape[0]
+        B, S1 = fixed.shape[:2]
         fixed = self.cond_encoder(fixed + self.cond_pos_emb[:, 1:])  # (B, S-1, d)
-        ts = torch.tensor(timesteps, device=obs.device)
-        t_tok = self.time_emb(ts).unsqueeze(1).to(fixed.dtype)  # (steps, 1, d)
-        t_mem = self.cond_encoder(t_tok + self.cond_pos_emb[:, :1])  # (steps, 1, d)
-        kv = []
-        for block in self.blocks:
-            kv_f, kv_t = (
-                block.cross_attn.kv(fixed),
-                block.cross_attn.kv(t_mem),
-            )  # (B, S-1, 2d), (steps, 1, 2d)
-            kv.append([torch.cat([kv_t[i].expand(B, 1, -1), kv_f], dim=1) for i in range(len(timesteps))])
-        mem_kv = [list(per_step) for per_step in zip(*kv)]  # [step][layer] (B, S, 2d)
+        steps = len(timesteps)
+        mem_kv: list[list[Tensor]] = [[] for _ in range(steps)]  # [step][layer] (B, S, 2d)
+        for block, kv_t in zip(self.blocks, self.time_kv(timesteps, fixed.dtype)):
+            kv_f = block.cross_attn.kv(fixed)  # (B, S-1, 2d)
+            two_d = kv_f.shape[-1]
+            full = torch.cat(
+                [kv_t[:, None].expand(steps, B, 1, two_d), kv_f[None].expand(steps, B, S1, two_d)], dim=2
+            )  # (steps, B, S, 2d): one copy per layer for all steps
+            for i in range(steps):
+                mem_kv[i].append(full[i])
         tables = [b.moe.inference_table(task) if isinstance(b.moe, MoELayer) else None for b in self.blocks]
         cond = Condition(
             task,
@@ -313,41 +315,99 @@ class Denoiser(nn.Module):
             cond.native = self.native_step(cond)
         return cond
 
+    def time_kv(self, timesteps: list[int], dtype: torch.dtype) -> list[Tensor]:
+        """Per block, the cross-attention keys and values of the time tokens of `timesteps`,
+        (steps, 1, 2d). They depend on the steps and the trunk only, not on the request: kept at
+        inference until one of the weights they come from changes."""
+        params = [*self.cond_encoder.parameters(), self.cond_pos_emb]
+        params += [p for b in self.blocks for p in b.cross_attn.kv.parameters()]
+        key = (tuple(timesteps), dtype, *((id(p), p._version, p.data_ptr()) for p in params))
+        hit = self._time_kv.get(key[0])
+        if hit is not None and hit[0] == key:
+            return hit[1]
+        ts = torch.tensor(timesteps, device=self.cond_pos_emb.device)
+        t_tok = self.time_emb(ts).unsqueeze(1).to(dtype)  # (steps, 1, d)
+        t_mem = self.cond_encoder(t_tok + self.cond_pos_emb[:, :1])  # (steps, 1, d)
+        kv = [b.cross_attn.kv(t_mem) for b in self.blocks]  # (steps, 1, 2d) each
+        if not torch.is_grad_enabled():
+            self._time_kv[key[0]] = (key, kv)
+        return kv
+
     def native_step(self, cond: Condition) -> DenoiseStep | None:
         """`step` for this chunk as one native call per step (sdp.kernels.step), or None where the
-        kernels do not build or a block's FFN has no native form."""
+        kernels do not build or a block's FFN has no native form. Kept per task until a tensor it
+        was built from changes (in place: its version; moved: its address), or the task's expert
+        tables, adapters or encoder are other objects."""
+        if not kernels.available("step"):
+            return None
         ffns = [
             getattr(b.moe, "native_ffn", lambda task, table: None)(cond.task, table)
             for b, table in zip(self.blocks, cond.moe_tables)
         ]
-        if not kernels.available("step") or any(f is None for f in ffns):
+        if any(f is None for f in ffns):
             return None
-        pk = lambda m: kernels.packed_linear(m.weight, m.bias)  # noqa: E731
         norms, adapters = cond.norms, cond.adapters
-        blocks = []
-        for n, (b, (router, table)) in enumerate(zip(self.blocks, ffns)):  # type: ignore[misc]
-            ad = None if adapters is None else (pk(adapters[n][0]), pk(adapters[n][2]))
-            ln = tuple((m.weight, m.bias) for m in (b.ln1, b.ln2, b.ln3))
-            attn = (pk(b.self_attn.q), pk(b.self_attn.kv), pk(b.self_attn.out))
-            blk = None if norms is None else norms[3 * n : 3 * n + 3]
-            blocks.append(
-                BlockWeights(ln, blk, attn, (pk(b.cross_attn.q), pk(b.cross_attn.out)), router, table, ad)  # type: ignore[arg-type]
+        enc = self.obs_encoders[cond.task]
+        quick = (tuple(id(x) for ffn in ffns for x in ffn), id(norms), id(adapters), id(enc))  # type: ignore[union-attr]
+        hit = self._native.get(cond.task)
+        if (
+            hit is not None
+            and hit[0] == quick
+            and all(t._version == v and t.data_ptr() == a for t, v, a in hit[1])
+        ):
+            return hit[2]
+        proj = enc.action
+        mods = [m for b in self.blocks for m in (b.self_attn.q, b.self_attn.kv, b.self_attn.out)]
+        mods += [m for b in self.blocks for m in (b.cross_attn.q, b.cross_attn.out)]
+        mods += [] if adapters is None else [m for a in adapters for m in (a[0], a[2])]
+        mods += [self.input_emb if proj is None else proj.input, self.head if proj is None else proj.output]
+        packed = {id(m): kernels.packed_linear(m.weight, m.bias) for m in mods}
+        pk = lambda m: packed[id(m)]  # noqa: E731
+        attn = [(pk(b.self_attn.q), pk(b.self_attn.kv), pk(b.self_attn.out)) for b in self.blocks]
+        cross = [(pk(b.cross_attn.q), pk(b.cross_attn.out)) for b in self.blocks]
+        ads = [
+            None if adapters is None else (pk(adapters[n][0]), pk(adapters[n][2]))
+            for n in range(len(self.blocks))
+        ]
+        io = (pk(mods[-2]), pk(mods[-1]))
+        plain = [p for b in self.blocks for m in (b.ln1, b.ln2, b.ln3) for p in (m.weight, m.bias)]
+        plain += [self.ln_f.weight, self.ln_f.bias, self.pos_emb] + ([] if norms is None else [norms])
+        plain += [t for m in mods for t in (m.weight, m.bias) if t is not None]
+        plain += [b.moe.routers[cond.task].weight for b in self.blocks if isinstance(b.moe, MoELayer)]
+        blocks = [
+            BlockWeights(
+                ((b.ln1.weight, b.ln1.bias), (b.ln2.weight, b.ln2.bias), (b.ln3.weight, b.ln3.bias)),
+                None if norms is None else norms[3 * n : 3 * n + 3],
+                attn[n],
+                cross[n],
+                ffns[n][0],  # type: ignore[index]
+                ffns[n][1],  # type: ignore[index]
+                ads[n],
             )
-        proj = self.obs_encoders[cond.task].action
-        return DenoiseStep(
+            for n, b in enumerate(self.blocks)
+        ]
+        step = DenoiseStep(
             blocks,
-            pk(self.input_emb if proj is None else proj.input),
+            io[0],
             self.pos_emb,
             cond.self_bias,
             cond.mem_bias,
             (self.ln_f.weight, self.ln_f.bias),
             None if norms is None else norms[-1],
-            pk(self.head if proj is None else proj.output),
+            io[1],
             self.cfg.n_head,
             self.cfg.top_k,
             self.cfg.renormalize_gates,
             self.ln_f.eps,
         )
+        self._native[cond.task] = (quick, [(t, t._version, t.data_ptr()) for t in plain], step)
+        return step
+
+    def __getstate__(self) -> dict:
+        """Copies and pickles leave the inference caches behind (native pointers do not copy)."""
+        state = self.__dict__.copy()
+        state["_time_kv"], state["_native"] = {}, {}
+        return state
 
     def step(self, sample: Tensor, i: int, cond: Condition) -> Tensor:
         """Inference: the predicted noise (B, H, Da) for sample (B, H, Da) at the chunk's i-th step;

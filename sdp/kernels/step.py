@@ -140,7 +140,9 @@ class DenoiseStep:
         eps = torch.empty(B, self.T, self.action_dim, dtype=torch.float32)
         kvs = [kv.float().contiguous() for kv in mem_kv]
         routing: list[tuple[Tensor, Tensor]] = []
-        for cb, kv, routed, C in zip(self.blocks, kvs, self.routed, self.candidates):
+        blocks = (_Block * len(self.blocks))()  # this call's copy: a DenoiseStep may serve threads at once
+        ctypes.memmove(blocks, self.blocks, ctypes.sizeof(blocks))
+        for cb, kv, routed, C in zip(blocks, kvs, self.routed, self.candidates):
             cb.mem_kv, cb.S = kv.data_ptr(), kv.shape[1]
             cb.probs = cb.idx = None
             if record and routed:
@@ -148,9 +150,10 @@ class DenoiseStep:
                 idx = torch.empty(B * self.T, self.top_k, dtype=torch.int64)
                 cb.probs, cb.idx = probs.data_ptr(), idx.data_ptr()
                 routing.append((probs, idx))
-        s = self.step
+        s = _Step()
+        ctypes.memmove(ctypes.byref(s), ctypes.byref(self.step), ctypes.sizeof(s))
         s.B, s.sample, s.eps = B, sample.data_ptr(), eps.data_ptr()
-        rc = self._lib.sdp_denoise_step(ctypes.byref(s), self.blocks)
+        rc = self._lib.sdp_denoise_step(ctypes.byref(s), blocks)
         if rc != 0:
             raise RuntimeError("sdp_denoise_step failed: out of memory")
         kernels.CALLS["denoise_step"] += 1

@@ -238,3 +238,36 @@ def test_fused_step_records_the_routing_of_every_step_and_layer(monkeypatch: pyt
         assert a.shape == (3 * pol.cfg.horizon, pol.cfg.top_k) and torch.equal(a, b)
     for a, b in zip(fused.probs, per_layer.probs):
         torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-5)
+
+
+def test_fused_step_follows_weight_changes(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The fused step is kept per task between chunks: an in-place change of any weight it reads
+    (a LayerNorm, an attention projection, the router, the time tokens' path) is seen next chunk."""
+    torch.manual_seed(0)
+    pol = _trained(SparseDiffusionPolicy(ModelConfig()))
+    obs = {k: torch.randn(2, pol.cfg.n_obs_steps, d) for k, d in pol.tasks["a"].obs_dims.items()}
+    act = lambda: pol.predict_action(obs, "a", generator=torch.Generator().manual_seed(0))  # noqa: E731
+    blk = pol.denoiser.blocks[1]
+    changes = [
+        blk.ln2.weight,
+        blk.cross_attn.q.weight,
+        blk.moe.routers["a"].weight,
+        pol.denoiser.cond_encoder[0].weight,
+        pol.denoiser.ln_f.bias,
+    ]
+    steps = pol.schedule.ddim_timesteps(pol.cfg.num_inference_steps)
+    before = act()
+    for p in changes:
+        with torch.no_grad():
+            p.add_(torch.randn_like(p) * 0.5)
+        fused = act()
+        monkeypatch.setattr(kernels, "ENABLED", set(kernels.KINDS) - {"step"})
+        per_layer = act()
+        monkeypatch.setattr(kernels, "ENABLED", set(kernels.KINDS))
+        torch.testing.assert_close(fused, per_layer, atol=1e-5, rtol=1e-5)
+        assert not torch.equal(fused, before)
+        before = fused
+        with torch.inference_mode():  # the time tokens' keys and values, kept between chunks
+            kept = pol.denoiser.time_kv(steps, torch.float32)
+            pol.denoiser._time_kv.clear()
+            assert all(torch.equal(a, b) for a, b in zip(kept, pol.denoiser.time_kv(steps, torch.float32)))

@@ -15,6 +15,7 @@ from tests.sdp.conftest import make_task
 
 @pytest.mark.slow
 def test_two_tasks_reach_low_action_mse_and_routers_differ() -> None:
+    torch.manual_seed(0)  # the model's initialisation; without it, it depended on the tests run before
     cfg = ModelConfig(n_layer=2, n_emb=64, n_head=4, expert_hidden=64, n_experts=4, mi_weight=0.05)
     policy = SparseDiffusionPolicy(cfg)
     tasks = {name: make_task(name, kind, cfg, n_episodes=16) for name, kind in (("a", 0), ("b", 1))}
