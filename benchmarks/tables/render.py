@@ -212,11 +212,13 @@ def render(st: State, meta: dict[str, Any]) -> str:
         *ablation(st),
         "",
     ]
+    from benchmarks.tables.speed import speed_section
     from benchmarks.tables.transfer import transfer_section  # these use cell() from here
     from benchmarks.tables.vision import vision_section
 
     out += transfer_section()
     out += vision_section()
+    out += speed_section()
     notes = meta.get("notes") or []
     if notes:
         out += ["## Notes", "", *[f"- {n}" for n in notes], ""]

@@ -153,7 +153,7 @@ def transfer_section(path: Path = RESULTS, steps_path: Path = STAGE_STEPS) -> li
         rows = {r["stage"]: r for r in s["rows"]}
         out += [
             f"One optimizer step on the default model, side by side in {s['rounds']} rounds (`benchmarks/stage_steps.py`,"
-            f" {s['cpu_model']}, {s['threads']} thread): base {rows['base']['s_per_step']:.3f} s, continual"
+            f" {s['cpu_model']}, {s['threads']} thread{'s' if s['threads'] != 1 else ''}): base {rows['base']['s_per_step']:.3f} s, continual"
             f" {rows['continual']['s_per_step']:.3f} s ({rows['continual']['over_base']:.2f}×), transfer"
             f" {rows['transfer']['s_per_step']:.3f} s (**{s['transfer_over_base']:.2f}×** a base step; goal 0.7).",
             "",

@@ -1,0 +1,79 @@
+"""docs/results.md's speed section (issue 17): the inference and training goals, from the JSON that
+benchmarks/moe_dispatch.py, serving.py, stage_steps.py and train_throughput.py write."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+RESULTS = Path(__file__).resolve().parents[1] / "results"
+
+# (label, file, how to read the ratio, goal as text, passes)
+GOALS: list[tuple[str, str, tuple[str, ...], str, Any]] = [
+    ("P1 /act p50, newest of 16 tasks (68 experts a layer) ÷ first, HTTP", "serving", ("ratios", "newest_over_first_task_p50"), "≤ 1.05", lambda r: r <= 1.05),
+    ("P1 pool 64 ÷ pool 8, batch 1", "moe_dispatch", ("ratios", "pool_64_over_8"), "≤ 1.05", lambda r: r <= 1.05),
+    ("P2 SDP-8 ÷ dense (same active parameters), batch 1", "moe_dispatch", ("ratios", "sdp8_over_dense"), "≤ 1.15", lambda r: r <= 1.15),
+    ("P3 SDP-8 ÷ its FLOP bound", "moe_dispatch", ("ratios", "sdp8_over_flop_bound"), "≤ 3", lambda r: r <= 3),
+    ("SDP-8 ÷ max(FLOP, memory) bound", "moe_dispatch", ("ratios", "sdp8_over_roofline"), "(reported)", None),
+    ("P5 throughput, 16 clients ÷ serial, HTTP", "serving", ("ratios", "concurrent_over_serial_throughput"), "≥ 2.5", lambda r: r >= 2.5),
+    ("/act p50 ÷ in-process predict p50, HTTP", "serving", ("ratios", "http_over_inproc_p50"), "≤ 1.3", lambda r: r <= 1.3),
+    ("/act p50, 16 tasks ÷ 1 task, HTTP", "serving", ("ratios", "many_tasks_over_one_task_p50"), "≤ 1.05", lambda r: r <= 1.05),
+    ("training samples/s, best SDP ÷ best dense", "train_throughput", ("best_sdp_over_best_dense",), "≥ 0.8", lambda r: r >= 0.8),
+    ("transfer step ÷ base step (issue 12)", "stage_steps", ("transfer_over_base",), "≤ 0.7", lambda r: r <= 0.7),
+]  # fmt: skip
+
+COMMANDS = {
+    "moe_dispatch": "python benchmarks/moe_dispatch.py --rounds 10",
+    "serving": "python benchmarks/serving.py",
+    "train_throughput": "python benchmarks/train_throughput.py --rounds 3 --steps 5 --threads 2",
+    "stage_steps": "python benchmarks/stage_steps.py --rounds 4 --steps 6 --threads 2",
+}
+
+
+def _machine(d: dict[str, Any]) -> str:
+    m = d.get("machine") or {}
+    cpu = m.get("cpu") or d.get("cpu_model") or "?"
+    return f"{cpu}, {m.get('kernels') or d.get('cpu_capability') or ''}".rstrip(", ")
+
+
+def speed_section(folder: Path = RESULTS) -> list[str]:
+    """Markdown lines for the recorded runs in `folder` (the goals whose JSON exists), or none."""
+    runs = {
+        n: json.loads((folder / f"{n}.json").read_text()) for n in COMMANDS if (folder / f"{n}.json").exists()
+    }
+    if not runs:
+        return []
+    out = [
+        "## Speed: inference and training (issue 17)",
+        "",
+        "Ratios measured side by side in one run of each benchmark (the host is shared and noisy: rerunning",
+        "moved some by 10-20%). Batch-1 latency is one action chunk (10 DDIM steps) on 1 torch thread.",
+        "",
+        "| Measure | Ratio | Goal | Met | Benchmark, host |",
+        "|---|---|---|---|---|",
+    ]
+    for label, name, path, goal, ok in GOALS:
+        if name not in runs:
+            continue
+        value: Any = runs[name]
+        for k in path:
+            value = value.get(k) if isinstance(value, dict) else None
+        if value is None:
+            continue
+        met = "—" if ok is None else ("yes" if ok(value) else "no")
+        out.append(f"| {label} | {value:.2f} | {goal} | {met} | `{name}`, {_machine(runs[name])} |")
+    out += ["", "Commands: " + "; ".join(f"`{COMMANDS[n]}`" for n in runs), ""]
+    md = runs.get("moe_dispatch")
+    if md:
+        rows = {r["model"]: r["ms"] for r in md.get("rows", [])}
+        steps = [k for k in rows if k.startswith("sdp-8 ")] + ["sdp-8"]
+        out += [
+            "What each change of the inference path bought on sdp-8 (ms per chunk, batch 1, one run):",
+            "",
+            "| Path | ms |",
+            "|---|---|",
+            *[f"| {k.removeprefix('sdp-8 ') if k != 'sdp-8' else 'default (fused step)'} | {rows[k]:.2f} |" for k in steps],
+            "",
+        ]  # fmt: skip
+    return out

@@ -1,0 +1,39 @@
+"""docs/results.md's speed section (benchmarks/tables/speed.py), from the benchmarks' JSON."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from benchmarks.tables.speed import speed_section
+
+
+def test_the_section_marks_each_goal_from_the_recorded_ratios(tmp_path: Path) -> None:
+    machine = {"cpu": "AMD EPYC", "kernels": "native-vec-v2"}
+    (tmp_path / "moe_dispatch.json").write_text(
+        json.dumps(
+            {
+                "machine": machine,
+                "ratios": {"pool_64_over_8": 1.5, "sdp8_over_dense": 1.1, "sdp8_over_flop_bound": 3.4},
+                "rows": [{"model": "sdp-8 torch", "ms": 60.0}, {"model": "sdp-8", "ms": 7.5}],
+            }
+        )
+    )
+    (tmp_path / "train_throughput.json").write_text(
+        json.dumps({"cpu_model": "AMD EPYC", "cpu_capability": "AVX2", "best_sdp_over_best_dense": 0.82})
+    )
+    text = "\n".join(speed_section(tmp_path))
+    assert "| P1 pool 64 ÷ pool 8, batch 1 | 1.50 | ≤ 1.05 | no |" in text
+    assert "| P2 SDP-8 ÷ dense (same active parameters), batch 1 | 1.10 | ≤ 1.15 | yes |" in text
+    assert "| P3 SDP-8 ÷ its FLOP bound | 3.40 | ≤ 3 | no |" in text
+    assert (
+        "| training samples/s, best SDP ÷ best dense | 0.82 | ≥ 0.8 | yes | `train_throughput`, AMD EPYC, AVX2 |"
+        in text
+    )
+    assert "| torch | 60.00 |" in text and "| default (fused step) | 7.50 |" in text
+    assert "HTTP" not in text  # no serving.json: its rows are left out, not invented
+    assert "`python benchmarks/moe_dispatch.py --rounds 10`" in text
+
+
+def test_no_recorded_run_gives_no_section(tmp_path: Path) -> None:
+    assert speed_section(tmp_path) == []
