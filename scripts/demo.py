@@ -42,13 +42,15 @@ from service.cli.remote import check_finished, console, follow_job
 # (task, learn mode): lift on an empty registry is a base stage
 STAGES = [("lift", "auto"), ("can", "continual"), ("bread", "transfer")]
 STAGE_KIND = {"auto": "base", "continual": "continual", "transfer": "transfer"}
-# Measured on a clean clone (2-core AMD EPYC, 2026-12-18, session 8), lift 1000 / can 1500 / bread
-# 1000: lift 100%, can 95%, bread (transfer) 75% of 20 episodes on new placements (seed 100000).
-# Training ran at 300-440 samples/s beside other work, so that run took about 70 min: 17 of them
-# demos (one process per task then), with the CI suite beside it for 40. Session 7 (2-core Xeon,
-# lift 2000 / can 2000 / bread 2000): lift 100%, can 85%, bread 80% in about 47 min (12 of them
-# .venv and demos) beside the CI suite, at 896-1,004 samples/s. At lr 3e-3 lift reaches
-# 90-100% by step 500, and can 90% by step 750, so the shorter stages lose nothing measured.
+# Measured on clean clones (2-core AMD EPYC, 2026-12-18, session 9), lift 1000 / can 1500 / bread
+# 1000, 20 episodes each on new placements (seed 100000): on a quiet host, 22 min in all (.venv
+# and demos included; training at 1,188-1,289 samples/s): lift 100%, can 65%, bread (transfer)
+# 70%; an earlier run with other work beside it (30 min): lift 100%, can 90%, bread 90%. Session
+# 8, same host: lift 100%, can 95%, bread 75%. The runs share demos and seeds, yet their training
+# differed from the first stage on (in one process a seed trains the same weights bit for bit; the
+# cause across processes is not found), and can's stage at 1500 steps spans 65-95%. Session 7
+# (2-core Xeon, 2000 steps each): lift 100%, can 85%, bread 80%.
+# At lr 3e-3 lift reaches 90-100% by step 500, and can 40-90% by step 750.
 # With lift at 1000 steps at lr 1e-3 (session 5) can reached only 40% and bread 35%: the lift trunk is
 # frozen for every later stage, so it must be trained well. `--steps N` sets every stage.
 # Every stage records its success curve at 3 points (step 0, half-way, the end; `curve_episodes` each).
