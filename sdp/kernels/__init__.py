@@ -4,9 +4,9 @@
   number of distinct experts its rows go to; `moe_rows` is its expert part (sdp/moe.py).
 - `attention_block`: an attention sublayer (projections, attention, output) in one call;
   `attention` and `linear_rows` (x @ W + b) are its parts, and `linear_rows` serves sdp.nn.Linear.
-- `step.DenoiseStep`: a whole denoising step (every decoder block and the head) in one call, built once
-  per chunk by sdp.denoiser.Denoiser.condition: the per-op Python and dispatch overhead between the
-  kernels above was half of a batch-1 chunk (issue 17).
+- `step.DenoiseStep`: a whole denoising step (every decoder block and the head) in one call, made
+  by sdp.denoiser.Denoiser.native_step and kept per task until a weight changes: the per-op Python
+  and dispatch overhead between the kernels above was half of a batch-1 chunk (issue 17).
 
 Each computes every row on its own with a fixed sequence of operations, so a row's result never
 depends on the other rows of the batch: the exactness that micro-batched serving promises holds by
@@ -17,7 +17,8 @@ from outside the package index. The shared object is cached under $SDP_KERNEL_CA
 is built with -march=native. ctypes releases the GIL during each call.
 
 Without a compiler, or with SDP_NATIVE_KERNELS=0, `available()` is False and the layers run their
-torch paths instead (also exact, slower). SDP_NATIVE_KERNELS=moe,linear enables only those kinds;
+torch paths instead (also exact, slower). SDP_NATIVE_KERNELS=moe,linear enables only those kinds
+("step", the fused step, needs moe, linear and attention);
 benchmarks toggle `ENABLED` to measure each. The paths give different last bits, so the kernels in
 use are part of the platform signature that goldens are stored with (sdp/machine.py).
 """

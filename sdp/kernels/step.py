@@ -3,8 +3,9 @@
 `Denoiser.step` on the kernels of sdp.kernels makes about 30 calls per decoder block (LayerNorms,
 norm adapters, two attention sublayers, the MoE layer, residual adds), each with its Python and
 dispatch overhead: at batch 1 on the default model that overhead was half of a chunk's time.
-`DenoiseStep` holds the step's weights as the kernel takes them (built once per chunk, by
-sdp.denoiser.Denoiser.condition) and runs the whole step, every block and the head, in one call.
+`DenoiseStep` holds the step's weights as the kernel takes them (made by
+sdp.denoiser.Denoiser.native_step, and kept per task until a tensor it reads changes) and runs the
+whole step, every block and the head, in one call.
 
 Each stage is a row kernel or a per-row loop, so a row's result still depends on that row only:
 micro-batched requests return what they return alone. LayerNorm (mean and variance in double) and
