@@ -360,7 +360,8 @@ class Denoiser(nn.Module):
         mods = [m for b in self.blocks for m in (b.self_attn.q, b.self_attn.kv, b.self_attn.out)]
         mods += [m for b in self.blocks for m in (b.cross_attn.q, b.cross_attn.out)]
         mods += [] if adapters is None else [m for a in adapters for m in (a[0], a[2])]
-        mods += [self.input_emb if proj is None else proj.input, self.head if proj is None else proj.output]
+        io_mods = (self.input_emb, self.head) if proj is None else (proj.input, proj.output)
+        mods += io_mods
         packed = {id(m): kernels.packed_linear(m.weight, m.bias) for m in mods}
         pk = lambda m: packed[id(m)]  # noqa: E731
         attn = [(pk(b.self_attn.q), pk(b.self_attn.kv), pk(b.self_attn.out)) for b in self.blocks]
@@ -369,7 +370,7 @@ class Denoiser(nn.Module):
             None if adapters is None else (pk(adapters[n][0]), pk(adapters[n][2]))
             for n in range(len(self.blocks))
         ]
-        io = (pk(mods[-2]), pk(mods[-1]))
+        io = (pk(io_mods[0]), pk(io_mods[1]))
         plain = [p for b in self.blocks for m in (b.ln1, b.ln2, b.ln3) for p in (m.weight, m.bias)]
         plain += [self.ln_f.weight, self.ln_f.bias, self.pos_emb] + ([] if norms is None else [norms])
         plain += [t for m in mods for t in (m.weight, m.bias) if t is not None]
@@ -414,14 +415,10 @@ class Denoiser(nn.Module):
         the same function as `forward` at that step's timestep."""
         if cond.native is not None:
             eps, routing = cond.native(sample, cond.mem_kv[i], cond.record is not None)
-            N, K = sample.shape[0] * sample.shape[1], self.cfg.top_k
             for probs, idx in routing:
                 cond.record.probs.append(probs)  # type: ignore[union-attr]
                 cond.record.choices.append(idx)  # type: ignore[union-attr]
-            routed = sum(cond.native.routed)
-            COUNTER.tokens += N * routed
-            COUNTER.routed_rows += N * K * routed
-            COUNTER.computed_rows += N * K * routed
+            COUNTER.add(sample.shape[0] * sample.shape[1] * cond.native.n_routed, self.cfg.top_k)
             return eps
         x = self.action_in(sample, cond.task) + self.pos_emb  # (B, H, d)
         norms, adapters = cond.norms, cond.adapters

@@ -127,6 +127,12 @@ class DispatchCounter:
     def reset(self) -> None:
         self.tokens = self.routed_rows = self.computed_rows = 0
 
+    def add(self, tokens: int, k: int, computed: int | None = None) -> None:
+        """`tokens` tokens routed to `k` experts each; `computed` rows ran (default: tokens * k)."""
+        self.tokens += tokens
+        self.routed_rows += tokens * k
+        self.computed_rows += tokens * k if computed is None else computed
+
 
 @dataclass
 class RoutingRecord:
@@ -326,9 +332,7 @@ class MoELayer(nn.Module):
     @staticmethod
     def _count(idx: Tensor) -> None:
         N, K = idx.shape
-        COUNTER.tokens += N
-        COUNTER.routed_rows += N * K
-        COUNTER.computed_rows += N * K
+        COUNTER.add(N, K)
 
     def _dispatch_rows(self, xf: Tensor, idx: Tensor, gate: Tensor, task: str) -> Tensor:
         """Inference without the native kernel (no C compiler, another device or dtype): rows
@@ -350,9 +354,7 @@ class MoELayer(nn.Module):
             outs.append(rows_matmul(hdn, w2[c], b2[c]))  # (n, 1, d)
             r0 += n
         out = torch.cat(outs).view(N * K, d)  # sorted by expert
-        COUNTER.tokens += N
-        COUNTER.routed_rows += N * K
-        COUNTER.computed_rows += N * K
+        COUNTER.add(N, K)
         y_rows = torch.empty_like(out).index_copy_(0, order, out)  # (token, k) order
         return (y_rows.view(N, K, d) * gate.unsqueeze(-1)).sum(1)  # (N, d)
 
@@ -395,9 +397,7 @@ class MoELayer(nn.Module):
             hdn = group_mm(F.gelu(hdn), bank.w2.to(dt), offs, seg_ends, grouped)  # (rows, d)
             outs.append(hdn.to(xf.dtype) + bank.b2.index_select(0, rows))
         out = outs[0] if len(outs) == 1 else torch.cat(outs)  # (total, d)
-        COUNTER.tokens += N
-        COUNTER.routed_rows += N * K
-        COUNTER.computed_rows += total
+        COUNTER.add(N, K, total)
         row_of = torch.empty_like(dest)
         row_of[order] = dest  # buffer row of each (token, k), in token order
         y_rows = out.index_select(0, row_of)  # (N*K, d)

@@ -27,16 +27,12 @@
 #endif
 typedef float vf __attribute__((vector_size(LANES * 4), aligned(4))); /* unaligned loads ok */
 
-#ifndef TR
 #if defined(__AVX512F__)
 #define TR 4 /* rows per tile */
 #else
 #define TR 3 /* AVX2 has 16 vector registers: 3 x 4 accumulators (4 x 4 spilled: 15-20% slower) */
 #endif
-#endif
-#ifndef NV
 #define NV 4 /* vectors per output block: TR * NV accumulators stay in registers */
-#endif
 #define JB (NV * LANES)
 _Static_assert(TR >= 1 && TR <= 4, "tile_linear specialises tile heights 1 to 4");
 

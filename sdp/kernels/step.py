@@ -17,6 +17,7 @@ signature that goldens are stored with.
 from __future__ import annotations
 
 import ctypes
+import functools
 from dataclasses import dataclass
 
 import torch
@@ -48,6 +49,16 @@ class _Step(ctypes.Structure):
         ("ln_eps", ctypes.c_float), ("sample", _P), ("input", _Lin), ("pos_emb", _P), ("self_mask", _P),
         ("mem_mask", _P), ("lnf_w", _P), ("lnf_b", _P), ("norms_f", _P), ("head", _Lin), ("eps", _P),
     ]  # fmt: skip
+
+
+@functools.cache
+def _denoise_step() -> ctypes._CFuncPtr:
+    """rows.c's sdp_denoise_step with its argument types (the structs above)."""
+    lib = kernels._lib()
+    assert lib is not None, "native kernels are not available (see sdp.kernels.available)"
+    fn = lib.sdp_denoise_step
+    fn.argtypes = [ctypes.POINTER(_Step), ctypes.POINTER(_Block)]
+    return fn
 
 
 def _lin(p: PackedLinear | None) -> _Lin:
@@ -87,10 +98,7 @@ class DenoiseStep:
         renormalize: bool,
         ln_eps: float,
     ):
-        lib = kernels._lib()
-        assert lib is not None, "native kernels are not available (see sdp.kernels.available)"
-        lib.sdp_denoise_step.argtypes = [ctypes.POINTER(_Step), ctypes.POINTER(_Block)]
-        self._lib = lib
+        self._fn = _denoise_step()
         c = lambda t: t.detach().float().contiguous()  # noqa: E731
         self._keep: list[object] = [action_in, head]  # everything the pointers point into
         keep = self._keep.append
@@ -102,10 +110,10 @@ class DenoiseStep:
             keep(t)
             return t.data_ptr()
 
-        self.d = pos_emb.shape[-1]
         self.T = pos_emb.shape[-2]
         self.top_k = top_k
         self.routed = [b.router is not None for b in blocks]
+        self.n_routed = sum(self.routed)  # blocks with an MoE layer (the others: a dense FFN)
         self.candidates = [b.experts.addresses.shape[1] for b in blocks]
         self.blocks = (_Block * len(blocks))()
         for cb, b in zip(self.blocks, blocks):
@@ -124,7 +132,7 @@ class DenoiseStep:
             if b.adapter is not None:
                 cb.ad1, cb.ad2 = _lin(b.adapter[0]), _lin(b.adapter[1])
         s = self.step = _Step()
-        s.T, s.d, s.n_head, s.top_k, s.n_layer = self.T, self.d, n_head, top_k, len(blocks)
+        s.T, s.d, s.n_head, s.top_k, s.n_layer = self.T, pos_emb.shape[-1], n_head, top_k, len(blocks)
         s.renorm, s.ln_eps = int(renormalize), ln_eps
         s.input, s.head = _lin(action_in), _lin(head)
         s.pos_emb, s.self_mask, s.mem_mask = ptr(pos_emb), ptr(self_bias), ptr(mem_bias)
@@ -145,7 +153,6 @@ class DenoiseStep:
         ctypes.memmove(blocks, self.blocks, ctypes.sizeof(blocks))
         for cb, kv, routed, C in zip(blocks, kvs, self.routed, self.candidates):
             cb.mem_kv, cb.S = kv.data_ptr(), kv.shape[1]
-            cb.probs = cb.idx = None
             if record and routed:
                 probs = torch.empty(B * self.T, C, dtype=torch.float32)
                 idx = torch.empty(B * self.T, self.top_k, dtype=torch.int64)
@@ -154,7 +161,7 @@ class DenoiseStep:
         s = _Step()
         ctypes.memmove(ctypes.byref(s), ctypes.byref(self.step), ctypes.sizeof(s))
         s.B, s.sample, s.eps = B, sample.data_ptr(), eps.data_ptr()
-        rc = self._lib.sdp_denoise_step(ctypes.byref(s), blocks)
+        rc = self._fn(ctypes.byref(s), blocks)
         if rc != 0:
             raise RuntimeError("sdp_denoise_step failed: out of memory")
         kernels.CALLS["denoise_step"] += 1
