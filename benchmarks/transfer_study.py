@@ -342,6 +342,55 @@ def _units() -> list[Unit]:
             train={"lr": 3e-3},
         )
     )
+    # session 10: stack's default transfer (t8, transfer_lr 1e-2) missed scratch by 0.06 at 1000 steps
+    # (0.84 against 0.90, intervals overlapping): both arms at twice the steps, and both at 1000 steps
+    # again with another seed (new parts' init, batches, noise), so that each arm has n = 100 to pool
+    u.append(
+        Unit(
+            "stack/d0-t8-lr1e2-2k",
+            "stack",
+            "transfer",
+            "can/chain-lr3",
+            2 * steps,
+            "t8 from can/chain-lr3, transfer_lr 1e-2, twice the steps",
+            train={"transfer_lr": 1e-2},
+            stage_opts={**t8},
+        )
+    )
+    u.append(
+        Unit(
+            "stack/scratch-lr3-2k",
+            "stack",
+            "base",
+            None,
+            2 * steps,
+            "from scratch, lr 3e-3",
+            train={"lr": 3e-3},
+        )
+    )
+    u.append(
+        Unit(
+            "stack/d0-t8-lr1e2-s1",
+            "stack",
+            "transfer",
+            "can/chain-lr3",
+            steps,
+            "t8 from can/chain-lr3, transfer_lr 1e-2, seed 1",
+            train={"transfer_lr": 1e-2, "seed": 1},
+            stage_opts={**t8},
+        )
+    )
+    u.append(
+        Unit(
+            "stack/scratch-lr3-s1",
+            "stack",
+            "base",
+            None,
+            steps,
+            "from scratch, lr 3e-3, seed 1",
+            train={"lr": 3e-3, "seed": 1},
+        )
+    )
     # Transfer units that name no FFN adapters were measured before they existed (run_stage's
     # default was none): pinned to none, so that they reproduce now that transfer's default has them.
     # Likewise they trained at `lr` (transfer_lr did not exist): pinned to it.

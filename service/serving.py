@@ -305,35 +305,63 @@ class PolicyServer:
     def current_version(self, task: str) -> int:
         """The task's alias, from the registry; while the database is down, the last version read,
         if it is still cached (RegistryUnavailable otherwise)."""
-        if time.monotonic() < self._db_down_until:  # it failed moments ago: do not wait on it again
-            cached = self._cached_alias(task)
-            if cached is not None:
-                return cached
+        stale = self._stale_version(task)
+        if stale is not None:
+            return stale
         try:
-            version = self._read_alias(task)
+            version = self._alias_read(task).result(timeout=ALIAS_READ_TIMEOUT_S)
+        except FutureTimeout:
+            return self._alias_failed(task, None)
         except Exception as e:
-            if not is_db_outage(e):
-                raise
-            self._db_down_until = time.monotonic() + RETRY_AFTER_S
-            cached = self._cached_alias(task)
-            if cached is None:
-                raise RegistryUnavailable(
-                    f"the registry database is unavailable ({first_line(e)}) and task {task!r} is not "
-                    f"in this server's policy cache; retry in {RETRY_AFTER_S} s"
-                ) from e
-            return cached
+            return self._alias_failed(task, e)
+        return self._alias_read_ok(task, version)
+
+    async def current_version_async(self, task: str) -> int:
+        """`current_version` from the event loop: the read runs on the alias threads, awaited."""
+        stale = self._stale_version(task)
+        if stale is not None:
+            return stale
+        try:
+            version = await asyncio.wait_for(
+                asyncio.wrap_future(self._alias_read(task)), ALIAS_READ_TIMEOUT_S
+            )
+        except asyncio.TimeoutError:
+            return self._alias_failed(task, None)
+        except Exception as e:
+            return self._alias_failed(task, e)
+        return self._alias_read_ok(task, version)
+
+    def _stale_version(self, task: str) -> int | None:
+        """Within RETRY_AFTER_S of a failed read: the cached version, without waiting on the database."""
+        if time.monotonic() < self._db_down_until:  # it failed moments ago: do not wait on it again
+            return self._cached_alias(task)
+        return None
+
+    def _alias_read(self, task: str) -> Future[int]:
+        return self._alias_reads.submit(self.registry.current_version, task)
+
+    def _alias_read_ok(self, task: str, version: int) -> int:
         with self._lock:
             self._aliases[task] = version
         return version
 
-    def _read_alias(self, task: str) -> int:
-        future = self._alias_reads.submit(self.registry.current_version, task)
-        try:
-            return future.result(timeout=ALIAS_READ_TIMEOUT_S)
-        except FutureTimeout:
-            raise RegistryUnavailable(
-                f"the registry database did not answer within {ALIAS_READ_TIMEOUT_S:.0f} s"
-            ) from None
+    def _alias_failed(self, task: str, e: Exception | None) -> int:
+        """A failed read (e None: it took over ALIAS_READ_TIMEOUT_S): an outage serves the cached
+        version; anything else (an unknown task) is raised."""
+        if e is not None and not is_db_outage(e):
+            raise e
+        self._db_down_until = time.monotonic() + RETRY_AFTER_S
+        cached = self._cached_alias(task)
+        if cached is not None:
+            return cached
+        reason = (
+            f"the registry database did not answer within {ALIAS_READ_TIMEOUT_S:.0f} s"
+            if e is None
+            else f"the registry database is unavailable ({first_line(e)})"
+        )
+        raise RegistryUnavailable(
+            f"{reason} and task {task!r} is not in this server's policy cache; retry in {RETRY_AFTER_S} s"
+        ) from e
 
     def _cached_alias(self, task: str) -> int | None:
         """The task's last-read version, if its policy is cached (counted as a stale serve)."""
@@ -344,26 +372,45 @@ class PolicyServer:
         self.metrics.stale_serves.inc()
         return version
 
-    def _prepare(
-        self, task: str, obs: dict[str, Any], seed: int | None
-    ) -> tuple[ServedPolicy, dict[str, torch.Tensor], torch.Tensor, int]:
-        version = self.current_version(task)
-        served = self.get(task, version)
+    def _peek(self, key: tuple[str, int]) -> ServedPolicy | None:
+        """The cached policy, counted as a hit, or None (a miss goes through `get`, off the loop)."""
+        with self._lock:
+            served = self._cache.get(key)
+            if served is not None:
+                self._cache.move_to_end(key)
+                self.metrics.cache_hits.inc()
+            return served
+
+    def _inputs(
+        self, served: ServedPolicy, obs: dict[str, Any], seed: int | None
+    ) -> tuple[dict[str, torch.Tensor], torch.Tensor, int]:
         x = prepare_obs(served.spec, served.policy.cfg.n_obs_steps, obs)
         seed = secrets.randbelow(SEED_MAX) if seed is None else seed
         cfg = served.policy.cfg
         da = served.spec.action_dim  # the task's own action space (not always the trunk's)
         noise = torch.randn((1, cfg.horizon, da), generator=torch.Generator().manual_seed(seed))
-        return served, x, noise, seed
+        return x, noise, seed
 
     async def act(self, task: str, obs: dict[str, Any], seed: int | None) -> dict[str, Any]:
-        """{"task", "version", "seed", "actions": (Ta, Da) as lists} for one observation history."""
-        served, x, noise, seed = await run_in_threadpool(self._prepare, task, obs, seed)
+        """{"task", "version", "seed", "actions": (Ta, Da) as lists} for one observation history.
+
+        A cached state-only task takes two thread hops: the alias read and the batcher. What may
+        block or take milliseconds (assembling a policy, decoding camera frames) runs in the thread
+        pool."""
+        version = await self.current_version_async(task)
+        served = self._peek((task, version))
+        if served is None:
+            served = await run_in_threadpool(self.get, task, version)
+        if served.spec.cameras:
+            x, noise, seed = await run_in_threadpool(self._inputs, served, obs, seed)
+        else:
+            x, noise, seed = self._inputs(served, obs, seed)
         actions = await asyncio.wrap_future(served.batcher.submit(x, noise))
         return {"task": task, "version": served.version, "seed": seed, "actions": actions.tolist()}
 
     def act_sync(self, task: str, obs: dict[str, Any], seed: int | None) -> dict[str, Any]:
         """`act` without an event loop (benchmarks, tests)."""
-        served, x, noise, seed = self._prepare(task, obs, seed)
+        served = self.get(task, self.current_version(task))
+        x, noise, seed = self._inputs(served, obs, seed)
         actions = served.batcher.submit(x, noise).result()
         return {"task": task, "version": served.version, "seed": seed, "actions": actions.tolist()}

@@ -5,7 +5,7 @@ from __future__ import annotations
 import io
 from typing import Any
 
-from sqlalchemy import select
+from sqlalchemy import bindparam, select
 from sqlalchemy.orm import Session
 
 from sdp.artifacts import sha256
@@ -15,6 +15,8 @@ from service.models import Alias, Blob, Evaluation, Expert, RouterCandidate, Rou
 from service.registry import loading
 from service.registry.base import RegistryBase
 from service.registry.types import ArtifactIntegrityError, NotFound, storable
+
+_ALIAS_OF = select(Alias.version).where(Alias.task == bindparam("task"))  # compiled once, cached
 
 
 def evaluation_view(e: Evaluation, full: bool = False) -> dict[str, Any]:
@@ -58,8 +60,10 @@ class ViewsMixin(RegistryBase):
         """The aliased version of a task (NotFound for an unknown task)."""
         if not storable(task):
             raise NotFound(f"unknown task {task!r}", field="task")
-        with self.session_factory() as s:
-            v = s.scalar(select(Alias.version).where(Alias.task == task))
+        # Core, not a Session: every /act reads this, and a Session's setup cost 0.36 ms of SQLite's
+        # 0.13 (benchmarks/serving.py's overhead ratio)
+        with self.engine.connect() as c:
+            v = c.execute(_ALIAS_OF, {"task": task}).scalar()
         if v is None:
             raise NotFound(f"unknown task {task!r}", field="task")
         return int(v)
