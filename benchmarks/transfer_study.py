@@ -391,6 +391,26 @@ def _units() -> list[Unit]:
             train={"lr": 3e-3, "seed": 1},
         )
     )
+    # Deliver 3: is square learnable on this CPU at all? Table A's run (lr 1e-3, 3000 steps) left it at
+    # 0.02 for SDP and 0.12 for FFT. Square as the continual third stage of the default (lr 3e-3)
+    # chain, at twice the default steps, with a 20-episode point every 1500 steps; and the same steps
+    # fine-tuning everything from the same library (FFT's arm, here from SDP's stage-2 policy)
+    for name, stage, why in (
+        ("square/chain-lr3-6k", "continual", "continual square after can/chain-lr3, defaults, 6000 steps"),
+        ("square/fft-lr3-6k", "fft", "fine-tune everything on square from can/chain-lr3, 6000 steps"),
+    ):
+        u.append(
+            Unit(
+                name,
+                "square",
+                stage,
+                "can/chain-lr3",
+                6000,
+                why,
+                curve_every=1500,
+                eval_old=("lift", "can"),
+            )
+        )
     # Transfer units that name no FFN adapters were measured before they existed (run_stage's
     # default was none): pinned to none, so that they reproduce now that transfer's default has them.
     # Likewise they trained at `lr` (transfer_lr did not exist): pinned to it.
