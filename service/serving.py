@@ -101,6 +101,50 @@ def prepare_obs(spec: TaskSpec, n_obs_steps: int, obs: dict[str, Any]) -> dict[s
     return out
 
 
+def _predict(
+    policy: SparseDiffusionPolicy, task: str, obs: dict[str, torch.Tensor], noise: torch.Tensor
+) -> torch.Tensor:
+    with torch.inference_mode():  # thread-local: entered in whichever thread computes
+        return policy.predict_action(obs, task, noise=noise)
+
+
+class RowSplitter:
+    """Splits a batch's rows over `workers` threads (the batcher's own and workers - 1 more), each
+    computing its share with `predict_action`. Every row is computed on its own whatever batch it is
+    in (sdp/nn.py), so the split changes throughput only, never an answer; the native kernels release
+    the GIL, so the shares run on separate cores. Shared by every policy's batcher."""
+
+    def __init__(self, workers: int, torch_threads: int):
+        self.workers = workers
+        self.shares = 0  # shares computed by the pool's threads (tests read it)
+        self._pool = ThreadPoolExecutor(
+            max_workers=workers - 1,
+            thread_name_prefix="sdp-rows",
+            initializer=torch.set_num_threads,  # size the new thread's pool first (see Batcher._run)
+            initargs=(torch_threads,),
+        )
+
+    def predict(
+        self, policy: SparseDiffusionPolicy, task: str, obs: dict[str, torch.Tensor], noise: torch.Tensor
+    ) -> torch.Tensor:
+        B = noise.shape[0]
+        n = min(self.workers, B)
+        cuts = [B * i // n for i in range(n + 1)]
+        parts = [(cuts[i], cuts[i + 1]) for i in range(n)]
+        rest = [
+            self._pool.submit(_predict, policy, task, {k: v[a:b] for k, v in obs.items()}, noise[a:b])
+            for a, b in parts[1:]
+        ]
+        a, b = parts[0]
+        first = _predict(policy, task, {k: v[a:b] for k, v in obs.items()}, noise[a:b])
+        out = torch.cat([first, *(f.result() for f in rest)])
+        self.shares += len(rest)
+        return out
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=False, cancel_futures=True)
+
+
 @dataclass
 class _Request:
     obs: dict[str, torch.Tensor]  # key -> (1, To, D)
@@ -118,10 +162,12 @@ class Batcher:
         max_batch: int,
         max_wait_s: float = 0.0,
         observe: Callable[[int, float], None] | None = None,
+        split: RowSplitter | None = None,
     ):
         self.policy, self.task = policy, task
         self.max_batch, self.max_wait_s = max_batch, max_wait_s
         self.observe = observe
+        self.split = split
         self.batches = 0
         self.largest_batch = 0
         self._q: queue.SimpleQueue[_Request | None] = queue.SimpleQueue()
@@ -196,8 +242,10 @@ class Batcher:
         try:
             obs = {k: torch.cat([r.obs[k] for r in batch]) for k in batch[0].obs}  # (B, To, D)
             noise = torch.cat([r.noise for r in batch])  # (B, H, Da)
-            with torch.inference_mode():
-                actions = self.policy.predict_action(obs, self.task, noise=noise)  # (B, Ta, Da)
+            if self.split is not None and len(batch) > 1:
+                actions = self.split.predict(self.policy, self.task, obs, noise)
+            else:
+                actions = _predict(self.policy, self.task, obs, noise)  # (B, Ta, Da)
         except BaseException as e:  # noqa: BLE001 - every waiter must hear of it
             for r in batch:
                 r.future.set_exception(e)
@@ -232,6 +280,8 @@ class PolicyServer:
         # alias reads run here, with a deadline: a server that hangs (frozen, stuck on its disk) holds
         # one of these threads, not the request
         self._alias_reads = ThreadPoolExecutor(max_workers=8, thread_name_prefix="sdp-alias-read")
+        workers = settings.batch_workers
+        self._split = RowSplitter(workers, settings.torch_threads) if workers > 1 else None
 
     # -- cache ------------------------------------------------------------------------------------
     def get(self, task: str, version: int) -> ServedPolicy:
@@ -282,7 +332,7 @@ class PolicyServer:
             lat.observe(seconds)
 
         s = self.settings
-        batcher = Batcher(policy, task, s.batch_max_size, s.batch_max_wait_ms / 1000.0, observe)
+        batcher = Batcher(policy, task, s.batch_max_size, s.batch_max_wait_ms / 1000.0, observe, self._split)
         return ServedPolicy(task, v, policy, policy.tasks[task], batcher)
 
     def cached(self) -> list[tuple[str, int]]:
@@ -300,6 +350,8 @@ class PolicyServer:
     def close(self) -> None:
         self.clear()
         self._alias_reads.shutdown(wait=False, cancel_futures=True)
+        if self._split is not None:
+            self._split.close()
 
     # -- acting -----------------------------------------------------------------------------------
     def current_version(self, task: str) -> int:

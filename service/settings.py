@@ -81,6 +81,12 @@ class Settings(BaseSettings):
     batch_max_wait_ms: float = Field(
         default=0.0, ge=0, description="Wait this long for a batch to fill; 0 = continuous batching."
     )
+    batch_workers: int = Field(
+        default=2,
+        ge=1,
+        description="Threads that share one micro-batch's rows, each computing its share on its own core "
+        "(every row is computed on its own, so answers do not change; 1: the batcher's thread alone).",
+    )
     torch_threads: int = Field(
         default=1,
         ge=1,

@@ -121,3 +121,37 @@ def test_a_new_batcher_thread_answers_like_every_later_call() -> None:
     finally:
         torch.set_num_threads(threads)
     assert torch.equal(answers[0], answers[1]) and torch.equal(answers[1], answers[2])
+
+
+def test_a_batch_split_over_threads_answers_each_row_as_alone(populated: Registry) -> None:
+    """RowSplitter: 7 requests in one batch, their rows shared by 3 threads (shares of 2, 2 and 3),
+    each get exactly what predict_action gives them alone."""
+    from service.serving import RowSplitter
+
+    policy, _ = populated.task_policy("a")
+    cfg = policy.cfg
+    gen = torch.Generator().manual_seed(1)
+    reqs = [
+        (
+            {
+                k: torch.randn(1, cfg.n_obs_steps, d, generator=gen)
+                for k, d in policy.tasks["a"].obs_dims.items()
+            },
+            torch.randn(1, cfg.horizon, cfg.action_dim, generator=gen),
+        )
+        for _ in range(7)
+    ]
+    split = RowSplitter(3, torch.get_num_threads())
+    sizes: list[int] = []
+    batcher = Batcher(
+        policy, "a", max_batch=8, max_wait_s=0.5, observe=lambda n, s: sizes.append(n), split=split
+    )
+    try:
+        got = [f.result(timeout=60) for f in [batcher.submit(o, n) for o, n in reqs]]
+    finally:
+        batcher.close()
+        split.close()
+    assert sizes == [7] and split.shares == 2  # the batcher's thread took one share, the pool two
+    with torch.inference_mode():
+        for (o, n), g in zip(reqs, got):
+            assert torch.equal(policy.predict_action(o, "a", noise=n)[0], g)
