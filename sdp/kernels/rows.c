@@ -36,6 +36,10 @@ typedef float vf __attribute__((vector_size(LANES * 4), aligned(4))); /* unalign
 #define JB (NV * LANES)
 _Static_assert(TR >= 1 && TR <= 4, "tile_linear specialises tile heights 1 to 4");
 
+/* A vector of -0.0: x + -0 == x for every x (+0 + -0 is +0), so the compiler drops the add and
+   broadcasts; with +0 it may not (-0 + +0 is +0), and each row paid a scalar add per input. */
+#define NEGZ ((vf){0} * -1.0f)
+
 static inline vf vload(const float *p) { return *(const vf *)p; }
 static inline void vstore(float *p, vf v) { *(vf *)p = v; }
 
@@ -55,7 +59,7 @@ static inline __attribute__((always_inline)) void tile_linear_n(const int tr, co
             vf wv[NV];
             for (int v = 0; v < NV; v++) wv[v] = vload(wb + i * JB + v * LANES);
             for (int r = 0; r < tr; r++) {
-                vf xb = (vf){0} + in[r][i];
+                vf xb = NEGZ + in[r][i]; /* x + -0 is x, bit for bit: a plain broadcast */
                 for (int v = 0; v < NV; v++) acc[r][v] += xb * wv[v];
             }
         }
