@@ -345,52 +345,34 @@ def _units() -> list[Unit]:
     # session 10: stack's default transfer (t8, transfer_lr 1e-2) missed scratch by 0.06 at 1000 steps
     # (0.84 against 0.90, intervals overlapping): both arms at twice the steps, and both at 1000 steps
     # again with another seed (new parts' init, batches, noise), so that each arm has n = 100 to pool
-    u.append(
-        Unit(
-            "stack/d0-t8-lr1e2-2k",
-            "stack",
-            "transfer",
-            "can/chain-lr3",
-            2 * steps,
-            "t8 from can/chain-lr3, transfer_lr 1e-2, twice the steps",
-            train={"transfer_lr": 1e-2},
-            stage_opts={**t8},
+    for suffix, n_steps, seed, why in (
+        ("-2k", 2 * steps, 0, ", twice the steps"),
+        ("-s1", steps, 1, ", seed 1"),
+    ):
+        extra = {"seed": seed} if seed else {}
+        u.append(
+            Unit(
+                f"stack/d0-t8-lr1e2{suffix}",
+                "stack",
+                "transfer",
+                "can/chain-lr3",
+                n_steps,
+                f"t8 from can/chain-lr3, transfer_lr 1e-2{why}",
+                train={"transfer_lr": 1e-2, **extra},
+                stage_opts={**t8},
+            )
         )
-    )
-    u.append(
-        Unit(
-            "stack/scratch-lr3-2k",
-            "stack",
-            "base",
-            None,
-            2 * steps,
-            "from scratch, lr 3e-3",
-            train={"lr": 3e-3},
+        u.append(
+            Unit(
+                f"stack/scratch-lr3{suffix}",
+                "stack",
+                "base",
+                None,
+                n_steps,
+                f"from scratch, lr 3e-3{why}",
+                train={"lr": 3e-3, **extra},
+            )
         )
-    )
-    u.append(
-        Unit(
-            "stack/d0-t8-lr1e2-s1",
-            "stack",
-            "transfer",
-            "can/chain-lr3",
-            steps,
-            "t8 from can/chain-lr3, transfer_lr 1e-2, seed 1",
-            train={"transfer_lr": 1e-2, "seed": 1},
-            stage_opts={**t8},
-        )
-    )
-    u.append(
-        Unit(
-            "stack/scratch-lr3-s1",
-            "stack",
-            "base",
-            None,
-            steps,
-            "from scratch, lr 3e-3, seed 1",
-            train={"lr": 3e-3, "seed": 1},
-        )
-    )
     # Deliver 3: is square learnable on this CPU at all? Table A's run (lr 1e-3, 3000 steps) left it at
     # 0.02 for SDP and 0.12 for FFT. Square as the continual third stage of the default (lr 3e-3)
     # chain, at twice the default steps, with a 20-episode point every 1500 steps; and the same steps

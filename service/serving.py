@@ -287,10 +287,8 @@ class PolicyServer:
     def get(self, task: str, version: int) -> ServedPolicy:
         key = (task, version)
         with self._lock:
-            served = self._cache.get(key)
+            served = self._hit(key)
             if served is not None:
-                self._cache.move_to_end(key)
-                self.metrics.cache_hits.inc()
                 return served
             pending = self._loading.get(key)
             owner = pending is None
@@ -427,11 +425,15 @@ class PolicyServer:
     def _peek(self, key: tuple[str, int]) -> ServedPolicy | None:
         """The cached policy, counted as a hit, or None (a miss goes through `get`, off the loop)."""
         with self._lock:
-            served = self._cache.get(key)
-            if served is not None:
-                self._cache.move_to_end(key)
-                self.metrics.cache_hits.inc()
-            return served
+            return self._hit(key)
+
+    def _hit(self, key: tuple[str, int]) -> ServedPolicy | None:
+        """The cached policy, counted as a hit and made the most recent, or None. Under the lock."""
+        served = self._cache.get(key)
+        if served is not None:
+            self._cache.move_to_end(key)
+            self.metrics.cache_hits.inc()
+        return served
 
     def _inputs(
         self, served: ServedPolicy, obs: dict[str, Any], seed: int | None

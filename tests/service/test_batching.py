@@ -33,6 +33,21 @@ def batch_sizes(metrics: str, task: str) -> tuple[float, float]:
     return float(ones.group(1)), float(count.group(1))
 
 
+def random_requests(
+    policy: Any, task: str, n: int, seed: int
+) -> list[tuple[dict[str, torch.Tensor], torch.Tensor]]:
+    """n (obs, noise) pairs of batch 1 for `task`, as the batcher takes them."""
+    cfg, gen = policy.cfg, torch.Generator().manual_seed(seed)
+    dims = policy.tasks[task].obs_dims
+    return [
+        (
+            {k: torch.randn(1, cfg.n_obs_steps, d, generator=gen) for k, d in dims.items()},
+            torch.randn(1, cfg.horizon, cfg.action_dim, generator=gen),
+        )
+        for _ in range(n)
+    ]
+
+
 def test_32_concurrent_requests_batch_and_match_their_unbatched_answers(
     populated: Registry, settings: Settings
 ) -> None:
@@ -72,20 +87,9 @@ def test_32_concurrent_requests_batch_and_match_their_unbatched_answers(
 
 def test_the_batcher_waits_for_a_batch_when_asked_and_survives_close(populated: Registry) -> None:
     policy, _ = populated.task_policy("a")
-    cfg = policy.cfg
     sizes: list[int] = []
     batcher = Batcher(policy, "a", max_batch=8, max_wait_s=0.5, observe=lambda n, s: sizes.append(n))
-    gen = torch.Generator().manual_seed(0)
-    reqs = [
-        (
-            {
-                k: torch.randn(1, cfg.n_obs_steps, d, generator=gen)
-                for k, d in policy.tasks["a"].obs_dims.items()
-            },
-            torch.randn(1, cfg.horizon, cfg.action_dim, generator=gen),
-        )
-        for _ in range(8)
-    ]
+    reqs = random_requests(policy, "a", 8, seed=0)
     futures = [batcher.submit(o, n) for o, n in reqs]
     got = [f.result(timeout=30) for f in futures]
     assert sizes == [8]
@@ -129,18 +133,7 @@ def test_a_batch_split_over_threads_answers_each_row_as_alone(populated: Registr
     from service.serving import RowSplitter
 
     policy, _ = populated.task_policy("a")
-    cfg = policy.cfg
-    gen = torch.Generator().manual_seed(1)
-    reqs = [
-        (
-            {
-                k: torch.randn(1, cfg.n_obs_steps, d, generator=gen)
-                for k, d in policy.tasks["a"].obs_dims.items()
-            },
-            torch.randn(1, cfg.horizon, cfg.action_dim, generator=gen),
-        )
-        for _ in range(7)
-    ]
+    reqs = random_requests(policy, "a", 7, seed=1)
     split = RowSplitter(3, torch.get_num_threads())
     sizes: list[int] = []
     batcher = Batcher(
