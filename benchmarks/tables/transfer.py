@@ -21,11 +21,45 @@ PAIRS = [
     ("stack", "stack/d0-t8", "stack/scratch-lr3"),
     ("stack", "stack/d0-t8-lr1e2", "stack/scratch-lr3"),  # transfer_lr 1e-2: the default since session 7
     ("stack", "stack/d0-t8-lr3e2", "stack/scratch-lr3"),
+    ("stack", "stack/d0-t8-lr1e2-s1", "stack/scratch-lr3-s1"),  # session 10: seed 1, the library retrained
+    ("stack", "stack/d0-t8-lr1e2-2k", "stack/scratch-lr3-2k"),
     ("bread", "bread/dlib-t8-2k", "bread/scratch-2k"),
     ("bread", "bread/d0-t8", "bread/scratch-lr3"),
     ("bread", "bread/d0-t8-lr1e2", "bread/scratch-lr3"),
     ("bread", "bread/d0-t8-2k", "bread/scratch-lr3-2k"),
 ]
+
+
+# (target, steps, transfer units, scratch units): both arms pooled over their seeds, where all are recorded
+POOLED = [
+    (
+        "stack",
+        1000,
+        ["stack/d0-t8-lr1e2", "stack/d0-t8-lr1e2-s1"],
+        ["stack/scratch-lr3", "stack/scratch-lr3-s1"],
+    ),
+]
+
+
+def pooled_cell(recs: list[dict[str, Any]]) -> str:
+    """Successes over every recorded final evaluation of `recs`, with its Wilson interval."""
+    k = sum(r["final"]["successes"] for r in recs)
+    n = sum(r["final"]["n_episodes"] for r in recs)
+    lo, hi = wilson_interval(k, n)
+    return f"{k / n:.2f} [{lo:.2f}, {hi:.2f}] n={n}"
+
+
+def pooled_lines(units: dict[str, Any]) -> list[str]:
+    out = []
+    for target, steps, tus, sus in POOLED:
+        t = [units[u] for u in tus if "final" in units.get(u, {})]
+        sc = [units[u] for u in sus if "final" in units.get(u, {})]
+        if len(t) == len(tus) and len(sc) == len(sus):
+            out.append(
+                f"- {target} at {steps} steps, pooled over seeds 0 and 1 ({', '.join(tus)} against "
+                f"{', '.join(sus)}): transfer {pooled_cell(t)}, from scratch {pooled_cell(sc)}."
+            )
+    return out
 
 
 def _lr(rec: dict[str, Any]) -> float:
@@ -148,6 +182,9 @@ def transfer_section(path: Path = RESULTS, steps_path: Path = STAGE_STEPS) -> li
         *table_b(units),
         "",
     ]
+    pooled = pooled_lines(units)
+    if pooled:
+        out += [*pooled, ""]
     if steps_path.exists():
         s = json.loads(steps_path.read_text())
         rows = {r["stage"]: r for r in s["rows"]}

@@ -59,3 +59,20 @@ def test_table_b_pairs_transfer_with_scratch_and_pools_the_mi_arms(tmp_path: Pat
 
 def test_no_section_without_a_study(tmp_path: Path) -> None:
     assert transfer_section(tmp_path / "none.json") == []
+
+
+def test_stack_arms_are_pooled_over_seeds_only_when_all_are_recorded(tmp_path: Path) -> None:
+    names = {
+        "stack/d0-t8-lr1e2": ("transfer", 42),
+        "stack/d0-t8-lr1e2-s1": ("transfer", 45),
+        "stack/scratch-lr3": ("base", 45),
+    }
+    units = {n: _unit(n, stage, 1000, k) for n, (stage, k) in names.items()}
+    path = tmp_path / "study.json"
+    path.write_text(json.dumps({"units": units}))
+    assert "pooled over seeds" not in "\n".join(transfer_section(path, tmp_path / "absent.json"))
+    units["stack/scratch-lr3-s1"] = _unit("stack/scratch-lr3-s1", "base", 1000, 44)
+    path.write_text(json.dumps({"units": units}))
+    md = "\n".join(transfer_section(path, tmp_path / "absent.json"))
+    line = next(ln for ln in md.splitlines() if "pooled over seeds" in ln)
+    assert "transfer 0.87 [0.79, 0.92] n=100, from scratch 0.89 [0.81, 0.94] n=100" in line  # 87/100, 89/100
