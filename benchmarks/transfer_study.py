@@ -373,6 +373,31 @@ def _units() -> list[Unit]:
                 train={"lr": 3e-3, **extra},
             )
         )
+    # issue 15's question, asked with state: image lift stalls near 0.5, and the BC-trained camera
+    # encoders read the cube's position but not its yaw (benchmarks/vision_locate.py). Does lift need
+    # the yaw? The default state lift (1.00 by 1000 steps in lift/lr3's curve) without cube_quat:
+    # cube_pos and gripper_to_cube_pos (robosuite's own keys) and the proprioception
+    u.append(
+        Unit(
+            "lift/no-yaw",
+            "lift",
+            "base",
+            None,
+            1500,
+            "base lift, defaults, observing no cube orientation (cube_pos, gripper_to_cube_pos, proprio)",
+            stage_opts={
+                "obs_keys": {
+                    "lift": [
+                        "cube_pos",
+                        "gripper_to_cube_pos",
+                        "robot0_eef_pos",
+                        "robot0_eef_quat",
+                        "robot0_gripper_qpos",
+                    ]
+                }
+            },
+        )
+    )
     # Deliver 3: is square learnable on this CPU at all? Table A's run (lr 1e-3, 3000 steps) left it at
     # 0.02 for SDP and 0.12 for FFT. Square as the continual third stage of the default (lr 3e-3)
     # chain, at twice the default steps, with a 20-episode point every 1500 steps; and the same steps
