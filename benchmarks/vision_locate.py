@@ -78,11 +78,14 @@ class Locator(nn.Module):
         self.encoders = nn.ModuleList(CameraEncoder(cfg) for _ in cameras)
         self.head = nn.Linear(sum(e.out_features for e in self.encoders), n_out)
 
-    def forward(self, imgs: dict[str, Tensor], random: bool, size: tuple[int, int]) -> Tensor:
+    def features(self, imgs: dict[str, Tensor], random: bool, size: tuple[int, int]) -> Tensor:
         feats = [
             enc(crop(imgs[k], size, random), self.temperature) for k, enc in zip(self.cameras, self.encoders)
         ]
-        return self.head(torch.cat(feats, -1))
+        return torch.cat(feats, -1)
+
+    def forward(self, imgs: dict[str, Tensor], random: bool, size: tuple[int, int]) -> Tensor:
+        return self.head(self.features(imgs, random, size))
 
 
 def run(variant: str, data: tuple, steps: int, batch: int, lr: float, crop_size: int) -> dict[str, Any]:
@@ -108,13 +111,7 @@ def run(variant: str, data: tuple, steps: int, batch: int, lr: float, crop_size:
         sched.step()
     wall = time.perf_counter() - t0
     model.eval()
-    with torch.no_grad():
-        pred = torch.cat(
-            [
-                model({k: v[i : i + 256] for k, v in val_x.items()}, False, size)
-                for i in range(0, val_y.shape[0], 256)
-            ]
-        )
+    pred = features(lambda imgs: model(imgs, False, size), val_x)
     return {
         "variant": variant,
         "train_wall_s": round(wall, 1),
@@ -166,6 +163,7 @@ def errors(pred: Tensor, data: tuple) -> dict[str, Any]:
 
 @torch.no_grad()
 def features(encode: Any, imgs: dict[str, Tensor]) -> Tensor:
+    """`encode` over `imgs` in chunks of 256 frames, without gradients."""
     n = next(iter(imgs.values())).shape[0]
     return torch.cat([encode({k: v[i : i + 256] for k, v in imgs.items()}) for i in range(0, n, 256)])
 
@@ -180,9 +178,7 @@ def frozen(
     if variant == "random":
         torch.manual_seed(0)
         loc = Locator(ModelConfig(), CAMERAS, 0.1, 1)
-        encode = lambda imgs: torch.cat(  # noqa: E731
-            [e(crop(imgs[k], size, False), loc.temperature) for k, e in zip(CAMERAS, loc.encoders)], -1
-        )
+        encode = lambda imgs: loc.features(imgs, False, size)  # noqa: E731
     else:
         from benchmarks.vision_lift import KEYS
         from sdp.config import TrainConfig

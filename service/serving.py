@@ -129,14 +129,12 @@ class RowSplitter:
     ) -> torch.Tensor:
         B = noise.shape[0]
         n = min(self.workers, B)
+        if n == 1:
+            return _predict(policy, task, obs, noise)
         cuts = [B * i // n for i in range(n + 1)]
-        parts = [(cuts[i], cuts[i + 1]) for i in range(n)]
-        rest = [
-            self._pool.submit(_predict, policy, task, {k: v[a:b] for k, v in obs.items()}, noise[a:b])
-            for a, b in parts[1:]
-        ]
-        a, b = parts[0]
-        first = _predict(policy, task, {k: v[a:b] for k, v in obs.items()}, noise[a:b])
+        shares = [({k: v[a:b] for k, v in obs.items()}, noise[a:b]) for a, b in zip(cuts, cuts[1:])]
+        rest = [self._pool.submit(_predict, policy, task, o, z) for o, z in shares[1:]]
+        first = _predict(policy, task, *shares[0])
         out = torch.cat([first, *(f.result() for f in rest)])
         self.shares += len(rest)
         return out
@@ -242,10 +240,8 @@ class Batcher:
         try:
             obs = {k: torch.cat([r.obs[k] for r in batch]) for k in batch[0].obs}  # (B, To, D)
             noise = torch.cat([r.noise for r in batch])  # (B, H, Da)
-            if self.split is not None and len(batch) > 1:
-                actions = self.split.predict(self.policy, self.task, obs, noise)
-            else:
-                actions = _predict(self.policy, self.task, obs, noise)  # (B, Ta, Da)
+            predict = _predict if self.split is None else self.split.predict
+            actions = predict(self.policy, self.task, obs, noise)  # (B, Ta, Da)
         except BaseException as e:  # noqa: BLE001 - every waiter must hear of it
             for r in batch:
                 r.future.set_exception(e)

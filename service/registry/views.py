@@ -60,8 +60,8 @@ class ViewsMixin(RegistryBase):
         """The aliased version of a task (NotFound for an unknown task)."""
         if not storable(task):
             raise NotFound(f"unknown task {task!r}", field="task")
-        # Core, not a Session: every /act reads this, and a Session's setup cost 0.36 ms of SQLite's
-        # 0.13 (benchmarks/serving.py's overhead ratio)
+        # Core, not a Session: every /act reads this, and through a Session the read took 0.36 ms on
+        # SQLite against 0.13 ms through Core (benchmarks/serving.py's overhead ratio)
         with self.engine.connect() as c:
             v = c.execute(_ALIAS_OF, {"task": task}).scalar()
         if v is None:
