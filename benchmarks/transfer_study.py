@@ -402,9 +402,13 @@ def _units() -> list[Unit]:
     # 0.02 for SDP and 0.12 for FFT. Square as the continual third stage of the default (lr 3e-3)
     # chain, at twice the default steps, with a 20-episode point every 1500 steps; and the same steps
     # fine-tuning everything from the same library (FFT's arm, here from SDP's stage-2 policy)
-    for name, stage, why in (
-        ("square/chain-lr3-6k", "continual", "continual square after can/chain-lr3, defaults, 6000 steps"),
-        ("square/fft-lr3-6k", "fft", "fine-tune everything on square from can/chain-lr3, 6000 steps"),
+    # Session 11: the 6000-step curve was still rising (0.10, 0.20, 0.35 at 1500-4500, 0.34 at 6000),
+    # so both arms again at 12,000 steps, a point every 3000.
+    for name, stage, n_square, why in (
+        ("square/chain-lr3-6k", "continual", 6000, "continual square after can/chain-lr3, defaults, 6000 steps"),
+        ("square/fft-lr3-6k", "fft", 6000, "fine-tune everything on square from can/chain-lr3, 6000 steps"),
+        ("square/chain-lr3-12k", "continual", 12000, "continual square after can/chain-lr3, 12,000 steps"),
+        ("square/fft-lr3-12k", "fft", 12000, "fine-tune everything on square from can/chain-lr3, 12,000 steps"),
     ):
         u.append(
             Unit(
@@ -412,10 +416,25 @@ def _units() -> list[Unit]:
                 "square",
                 stage,
                 "can/chain-lr3",
-                6000,
+                n_square,
                 why,
-                curve_every=1500,
+                curve_every=n_square // 4,
                 eval_old=("lift", "can"),
+            )
+        )
+    # Deliver 1's "richer library": stack by the default transfer from lift + can + square (the
+    # 12,000-step square stage), against the lift + can library's arms above (same seeds, same steps)
+    for seed in (0, 1):
+        u.append(
+            Unit(
+                "stack/sq-t8-lr1e2" + (f"-s{seed}" if seed else ""),
+                "stack",
+                "transfer",
+                "square/chain-lr3-12k",
+                steps,
+                f"t8 from lift + can + square (square/chain-lr3-12k), transfer_lr 1e-2, seed {seed}",
+                train={"transfer_lr": 1e-2, **({"seed": seed} if seed else {})},
+                stage_opts={**t8},
             )
         )
     # Transfer units that name no FFN adapters were measured before they existed (run_stage's
