@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/serving.py [--requests 60] [--clients 16] [--tasks 16] [--repeats 3]
 
-Three ratios, all measured in this one run (the machine is shared and noisy, so the conditions are
+The ratios below, all measured in this one run (the machine is shared and noisy, so the conditions are
 interleaved round by round and each ratio uses the median over rounds):
 
 - overhead: /act p50 at batch 1 / in-process `predict_action` p50 (goal <= 1.3)
@@ -12,6 +12,12 @@ interleaved round by round and each ratio uses the median over rounds):
 - pool (P1 of issue 17): /act p50 of the newest task of the `--tasks`-task registry, whose routers
   see the whole pool (8 + 4 (N-1) experts per layer), / that of its first task, whose routers see 8
   (goal <= 1.05)
+
+/act is driven by a lean HTTP/1.1 client (benchmarks/loadgen.py: keep-alive connections, bodies
+encoded before the clock starts, as wrk does), whose own CPU per request is recorded: on a 2-core
+host the load generator shares the server's cores, and 16 httpx threads cost 4.3-4.8 core-ms per
+request there (session 11), which the throughput ratio then charged to the server. The p50 of a
+Python caller on httpx is recorded too (`http_p50_httpx_s`).
 
 Two servers run side by side on 127.0.0.1: one on a registry holding only task t0, one on a registry
 where t1..t{N-1} were added as continual stages (the expert pool grows by 4 per layer each time).
@@ -30,7 +36,6 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -41,6 +46,7 @@ sys.path.insert(0, str(ROOT))
 import httpx  # noqa: E402
 import torch  # noqa: E402
 
+from benchmarks import loadgen  # noqa: E402
 from sdp import kernels  # noqa: E402
 from sdp.artifacts import export_stage  # noqa: E402
 from sdp.config import ModelConfig, TaskSpec, TrainConfig  # noqa: E402
@@ -112,55 +118,49 @@ def latencies(
     client: httpx.Client, policy: Any, targets: dict[str, tuple[str, str]], n: int
 ) -> dict[str, float]:
     """p50 of in-process predict and of /act on each (server, task), the samples interleaved one by
-    one so that load from other tenants of the machine hits every condition alike."""
-    times: dict[str, list[float]] = {"inproc": [], **{k: [] for k in targets}}
-    for i in range(n):
-        body = obs_body(i)
-        obs = {k: torch.tensor(v)[None] for k, v in body["obs"].items()}
-        t0 = time.perf_counter()
-        policy.predict_action(obs, "t0", generator=torch.Generator().manual_seed(i))
-        times["inproc"].append(time.perf_counter() - t0)
-        for name, (base, task) in targets.items():
+    one so that load from other tenants of the machine hits every condition alike. /act is timed
+    with the lean client (benchmarks/loadgen.py, bodies encoded before the clock starts) and, on the
+    first target, with httpx as well (`<name>_httpx`: what a Python caller using httpx sees)."""
+    conns = {name: loadgen.Conn(base) for name, (base, _) in targets.items()}
+    first = next(iter(targets))
+    times: dict[str, list[float]] = {"inproc": [], **{k: [] for k in targets}, f"{first}_httpx": []}
+    try:
+        for i in range(n):
+            body = obs_body(i)
+            obs = {k: torch.tensor(v)[None] for k, v in body["obs"].items()}
+            reqs = {k: loadgen.encode_post(b, f"/policy/{t}/act", body) for k, (b, t) in targets.items()}
+            t0 = time.perf_counter()
+            policy.predict_action(obs, "t0", generator=torch.Generator().manual_seed(i))
+            times["inproc"].append(time.perf_counter() - t0)
+            for name, conn in conns.items():
+                t0 = time.perf_counter()
+                conn.post(reqs[name])
+                times[name].append(time.perf_counter() - t0)
+            base, task = targets[first]
             t0 = time.perf_counter()
             r = client.post(f"{base}/policy/{task}/act", json=body)
-            times[name].append(time.perf_counter() - t0)
+            times[f"{first}_httpx"].append(time.perf_counter() - t0)
             r.raise_for_status()
+    finally:
+        for conn in conns.values():
+            conn.close()
     return {k: statistics.median(v) for k, v in times.items()}
 
 
-def throughput(base: str, task: str, n: int, clients: int) -> float:
-    """Requests per second for n requests spread over `clients` threads (1: one at a time)."""
+def throughput(base: str, task: str, n: int, clients: int) -> loadgen.Run:
+    """n requests over `clients` keep-alive connections, each sending its share back to back
+    (1: one at a time), from the lean load generator (bodies encoded before the clock starts)."""
     per = n // clients
-    errors: list[BaseException] = []
-    barrier = threading.Barrier(clients + 1)
-
-    def run(k: int) -> None:
-        with httpx.Client(timeout=60) as c:
-            c.get(f"{base}/healthz")  # connect before the clock starts
-            barrier.wait()
-            try:
-                for i in range(per):
-                    c.post(f"{base}/policy/{task}/act", json=obs_body(k * per + i)).raise_for_status()
-            except BaseException as e:  # noqa: BLE001
-                errors.append(e)
-
-    threads = [threading.Thread(target=run, args=(k,)) for k in range(clients)]
-    for t in threads:
-        t.start()
-    barrier.wait()
-    t0 = time.perf_counter()
-    for t in threads:
-        t.join()
-    wall = time.perf_counter() - t0
-    if errors:
-        raise errors[0]
-    return per * clients / wall
+    bodies = [loadgen.encode_post(base, f"/policy/{task}/act", obs_body(i)) for i in range(per * clients)]
+    return loadgen.run(base, [bodies[k * per : (k + 1) * per] for k in range(clients)])
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--requests", type=int, default=40, help="latency samples per condition and round")
-    ap.add_argument("--throughput-requests", type=int, default=96, help="requests per throughput measurement")
+    ap.add_argument(
+        "--throughput-requests", type=int, default=192, help="requests per throughput measurement"
+    )
     ap.add_argument("--clients", type=int, default=16, help="concurrent clients for the throughput ratio")
     ap.add_argument("--tasks", type=int, default=16, help="tasks in the larger registry")
     ap.add_argument("--repeats", type=int, default=3, help="interleaved rounds")
@@ -208,10 +208,13 @@ def main() -> None:
                 row = {
                     "inproc_p50_s": lat["inproc"],
                     "http_p50_s": lat["one"],
+                    "http_p50_httpx_s": lat["one_httpx"],
                     "http_p50_many_tasks_s": lat["many"],
                     "http_p50_newest_task_s": lat["newest"],
-                    "serial_rps": serial,
-                    "concurrent_rps": concurrent,
+                    "serial_rps": serial.rps,
+                    "concurrent_rps": concurrent.rps,
+                    "serial_client_core_ms": serial.client_core_ms,
+                    "concurrent_client_core_ms": concurrent.client_core_ms,
                 }
                 rounds.append(row)
                 print(f"round {r + 1}: " + ", ".join(f"{k}={v:.4g}" for k, v in row.items()))
@@ -229,6 +232,7 @@ def main() -> None:
         "concurrent_over_serial_throughput": med["concurrent_rps"] / med["serial_rps"],
         "many_tasks_over_one_task_p50": med["http_p50_many_tasks_s"] / med["http_p50_s"],
         "newest_over_first_task_p50": med["http_p50_newest_task_s"] / med["http_p50_many_tasks_s"],
+        "httpx_over_inproc_p50": med["http_p50_httpx_s"] / med["inproc_p50_s"],  # no goal: the caller's cost
     }
     goals = {
         "http_over_inproc_p50": ("<=", 1.3),
@@ -264,6 +268,12 @@ def main() -> None:
         op, goal = goals[key]
         ok = ratios[key] <= goal if op == "<=" else ratios[key] >= goal
         print(f"| {label} | {ratios[key]:.3f} {'ok' if ok else 'MISSED'} | {op} {goal} | {values} |")
+    print(
+        f"\nthe same /act from httpx: p50 {med['http_p50_httpx_s'] * 1e3:.2f} ms "
+        f"({med['http_p50_httpx_s'] / med['inproc_p50_s']:.3f}x in-process); the load generator's own CPU: "
+        f"{med['serial_client_core_ms']:.3f} core-ms a request serially, "
+        f"{med['concurrent_client_core_ms']:.3f} with {args.clients} clients"
+    )
     result = {
         "ratios": ratios,
         "goals": {k: f"{op} {g}" for k, (op, g) in goals.items()},

@@ -5,7 +5,13 @@
   tasks and experts join the registry. Concurrent misses for one key assemble it once.
 - Batching is continuous: a request that finds the policy idle runs at once, alone; requests that
   arrive while a batch runs are gathered into the next batch (up to `batch_max_size`;
-  `batch_max_wait_ms` > 0 also waits that long for a batch to fill).
+  `batch_max_wait_ms` > 0 also waits that long for a batch to fill). A policy has `batch_workers`
+  batcher threads on one queue, so that many batches run at once, each on its own core (the native
+  kernels release the GIL): a request that arrives while one batch runs starts on an idle thread
+  instead of waiting for it. On 2 cores this beat sharing one batch's rows over two threads at 2, 4
+  and 16 concurrent clients (142 against 111, 177 against 158, 251 against 241 requests/s, one run
+  each, session 11): a batch computes each row faster the more rows it has, and split batches had
+  half as many.
 - Exactness: each request's diffusion noise is drawn from its own seed
   (`torch.Generator().manual_seed(seed)`), and every row of `predict_action` is independent of the
   batch it is computed in (sdp/nn.py), so a batched request returns exactly what it returns alone,
@@ -108,41 +114,6 @@ def _predict(
         return policy.predict_action(obs, task, noise=noise)
 
 
-class RowSplitter:
-    """Splits a batch's rows over `workers` threads (the batcher's own and workers - 1 more), each
-    computing its share with `predict_action`. Every row is computed on its own whatever batch it is
-    in (sdp/nn.py), so the split changes throughput only, never an answer; the native kernels release
-    the GIL, so the shares run on separate cores. Shared by every policy's batcher."""
-
-    def __init__(self, workers: int, torch_threads: int):
-        self.workers = workers
-        self.shares = 0  # shares computed by the pool's threads (tests read it)
-        self._pool = ThreadPoolExecutor(
-            max_workers=workers - 1,
-            thread_name_prefix="sdp-rows",
-            initializer=torch.set_num_threads,  # size the new thread's pool first (see Batcher._run)
-            initargs=(torch_threads,),
-        )
-
-    def predict(
-        self, policy: SparseDiffusionPolicy, task: str, obs: dict[str, torch.Tensor], noise: torch.Tensor
-    ) -> torch.Tensor:
-        B = noise.shape[0]
-        n = min(self.workers, B)
-        if n == 1:
-            return _predict(policy, task, obs, noise)
-        cuts = [B * i // n for i in range(n + 1)]
-        shares = [({k: v[a:b] for k, v in obs.items()}, noise[a:b]) for a, b in zip(cuts, cuts[1:])]
-        rest = [self._pool.submit(_predict, policy, task, o, z) for o, z in shares[1:]]
-        first = _predict(policy, task, *shares[0])
-        out = torch.cat([first, *(f.result() for f in rest)])
-        self.shares += len(rest)
-        return out
-
-    def close(self) -> None:
-        self._pool.shutdown(wait=False, cancel_futures=True)
-
-
 @dataclass
 class _Request:
     obs: dict[str, torch.Tensor]  # key -> (1, To, D)
@@ -151,7 +122,8 @@ class _Request:
 
 
 class Batcher:
-    """One thread per policy that computes queued requests in batches (see the module docstring)."""
+    """`threads` threads per policy that compute queued requests in batches (see the module
+    docstring). Threads start with the first request and stop when the batcher is closed."""
 
     def __init__(
         self,
@@ -160,18 +132,18 @@ class Batcher:
         max_batch: int,
         max_wait_s: float = 0.0,
         observe: Callable[[int, float], None] | None = None,
-        split: RowSplitter | None = None,
+        threads: int = 1,
     ):
         self.policy, self.task = policy, task
+        self.threads = threads
         self.max_batch, self.max_wait_s = max_batch, max_wait_s
         self.observe = observe
-        self.split = split
         self.batches = 0
         self.largest_batch = 0
         self._q: queue.SimpleQueue[_Request | None] = queue.SimpleQueue()
         self._lock = threading.Lock()
         self._closed = False
-        self._running = False
+        self._live = 0  # batcher threads running
 
     def submit(self, obs: dict[str, torch.Tensor], noise: torch.Tensor) -> Future[torch.Tensor]:
         req = _Request(obs, noise)
@@ -179,9 +151,12 @@ class Batcher:
             self._q.put(req)
             if self._closed:  # a late request to an evicted policy: serve it, then stop again
                 self._q.put(None)
-            if not self._running:
-                self._running = True
-                threading.Thread(target=self._run, name=f"sdp-batcher-{self.task}", daemon=True).start()
+            if self._live == 0:
+                n = 1 if self._closed else self.threads
+                for i in range(n):
+                    name = f"sdp-batcher-{self.task}" + (f"-{i}" if n > 1 else "")
+                    threading.Thread(target=self._run, name=name, daemon=True).start()
+                self._live = n
         return req.future
 
     def close(self) -> None:
@@ -211,11 +186,15 @@ class Batcher:
         return batch, closing
 
     def _stop_if_idle(self) -> bool:
+        """After a thread took a stop mark: it stops if nothing is queued, and hands a mark on to the
+        next thread, so that every thread of a closed batcher stops."""
         with self._lock:
-            if self._q.empty():
-                self._running = False
-                return True
-            return False
+            if not self._q.empty():
+                return False
+            self._live -= 1
+            if self._live > 0:
+                self._q.put(None)
+            return True
 
     def _run(self) -> None:
         # A new thread's OpenMP pool starts at its default size (the core count); torch resizes it to
@@ -240,14 +219,14 @@ class Batcher:
         try:
             obs = {k: torch.cat([r.obs[k] for r in batch]) for k in batch[0].obs}  # (B, To, D)
             noise = torch.cat([r.noise for r in batch])  # (B, H, Da)
-            predict = _predict if self.split is None else self.split.predict
-            actions = predict(self.policy, self.task, obs, noise)  # (B, Ta, Da)
+            actions = _predict(self.policy, self.task, obs, noise)  # (B, Ta, Da)
         except BaseException as e:  # noqa: BLE001 - every waiter must hear of it
             for r in batch:
                 r.future.set_exception(e)
             return
-        self.batches += 1
-        self.largest_batch = max(self.largest_batch, len(batch))
+        with self._lock:
+            self.batches += 1
+            self.largest_batch = max(self.largest_batch, len(batch))
         if self.observe is not None:
             self.observe(len(batch), time.perf_counter() - t0)
         for i, r in enumerate(batch):
@@ -276,8 +255,6 @@ class PolicyServer:
         # alias reads run here, with a deadline: a server that hangs (frozen, stuck on its disk) holds
         # one of these threads, not the request
         self._alias_reads = ThreadPoolExecutor(max_workers=8, thread_name_prefix="sdp-alias-read")
-        workers = settings.batch_workers
-        self._split = RowSplitter(workers, settings.torch_threads) if workers > 1 else None
 
     # -- cache ------------------------------------------------------------------------------------
     def get(self, task: str, version: int) -> ServedPolicy:
@@ -326,7 +303,8 @@ class PolicyServer:
             lat.observe(seconds)
 
         s = self.settings
-        batcher = Batcher(policy, task, s.batch_max_size, s.batch_max_wait_ms / 1000.0, observe, self._split)
+        wait_s = s.batch_max_wait_ms / 1000.0
+        batcher = Batcher(policy, task, s.batch_max_size, wait_s, observe, threads=s.batch_workers)
         return ServedPolicy(task, v, policy, policy.tasks[task], batcher)
 
     def cached(self) -> list[tuple[str, int]]:
@@ -344,8 +322,6 @@ class PolicyServer:
     def close(self) -> None:
         self.clear()
         self._alias_reads.shutdown(wait=False, cancel_futures=True)
-        if self._split is not None:
-            self._split.close()
 
     # -- acting -----------------------------------------------------------------------------------
     def current_version(self, task: str) -> int:

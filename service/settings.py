@@ -84,8 +84,9 @@ class Settings(BaseSettings):
     batch_workers: int = Field(
         default=2,
         ge=1,
-        description="Threads that share one micro-batch's rows, each computing its share on its own core "
-        "(every row is computed on its own, so answers do not change; 1: the batcher's thread alone).",
+        description="Batcher threads per policy: this many micro-batches of one task computed at once, "
+        "each on its own core (every row is computed on its own, so answers do not change; 1: one "
+        "batch at a time).",
     )
     torch_threads: int = Field(
         default=1,

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import re
 import threading
+import time
 from typing import Any
 
 import torch
@@ -127,24 +128,31 @@ def test_a_new_batcher_thread_answers_like_every_later_call() -> None:
     assert torch.equal(answers[0], answers[1]) and torch.equal(answers[1], answers[2])
 
 
-def test_a_batch_split_over_threads_answers_each_row_as_alone(populated: Registry) -> None:
-    """RowSplitter: 7 requests in one batch, their rows shared by 3 threads (shares of 2, 2 and 3),
-    each get exactly what predict_action gives them alone."""
-    from service.serving import RowSplitter
-
+def test_two_batcher_threads_compute_two_batches_at_once_each_row_as_alone(populated: Registry) -> None:
+    """threads=2: 8 requests queued at once make two batches of 4, computed by two threads at the same
+    time, and each request gets exactly what predict_action gives it alone. Closing stops both."""
     policy, _ = populated.task_policy("a")
-    reqs = random_requests(policy, "a", 7, seed=1)
-    split = RowSplitter(3, torch.get_num_threads())
-    sizes: list[int] = []
-    batcher = Batcher(
-        policy, "a", max_batch=8, max_wait_s=0.5, observe=lambda n, s: sizes.append(n), split=split
-    )
+    reqs = random_requests(policy, "a", 8, seed=1)
+    spans: list[tuple[int, str, float, float]] = []  # (size, thread, start, end) per batch
+
+    def observe(n: int, seconds: float) -> None:
+        end = time.perf_counter()
+        spans.append((n, threading.current_thread().name, end - seconds, end))
+
+    batcher = Batcher(policy, "a", max_batch=4, max_wait_s=0.5, observe=observe, threads=2)
     try:
         got = [f.result(timeout=60) for f in [batcher.submit(o, n) for o, n in reqs]]
     finally:
         batcher.close()
-        split.close()
-    assert sizes == [7] and split.shares == 2  # the batcher's thread took one share, the pool two
+    assert sorted(n for n, *_ in spans) == [4, 4]
+    (_, t1, s1, e1), (_, t2, s2, e2) = spans
+    assert t1 != t2 and s2 < e1 and s1 < e2, spans  # two threads, overlapping in time
     with torch.inference_mode():
         for (o, n), g in zip(reqs, got):
             assert torch.equal(policy.predict_action(o, "a", noise=n)[0], g)
+    deadline = time.monotonic() + 10
+    while any(t.name.startswith("sdp-batcher-a-") for t in threading.enumerate()):
+        assert time.monotonic() < deadline, "a closed batcher's threads did not stop"
+        time.sleep(0.01)
+    late = batcher.submit(*reqs[0]).result(timeout=30)  # a late request still gets its answer
+    assert torch.equal(late, got[0])
