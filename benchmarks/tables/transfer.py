@@ -23,6 +23,8 @@ PAIRS = [
     ("stack", "stack/d0-t8-lr3e2", "stack/scratch-lr3"),
     ("stack", "stack/d0-t8-lr1e2-s1", "stack/scratch-lr3-s1"),  # session 10: seed 1, the library retrained
     ("stack", "stack/d0-t8-lr1e2-2k", "stack/scratch-lr3-2k"),
+    ("stack", "stack/sq-t8-lr1e2", "stack/scratch-lr3"),  # session 11: the lift + can + square library
+    ("stack", "stack/sq-t8-lr1e2-s1", "stack/scratch-lr3-s1"),
     ("bread", "bread/dlib-t8-2k", "bread/scratch-2k"),
     ("bread", "bread/d0-t8", "bread/scratch-lr3"),
     ("bread", "bread/d0-t8-lr1e2", "bread/scratch-lr3"),
@@ -38,6 +40,22 @@ POOLED = [
         ["stack/d0-t8-lr1e2", "stack/d0-t8-lr1e2-s1"],
         ["stack/scratch-lr3", "stack/scratch-lr3-s1"],
     ),
+    (
+        "stack",
+        1000,
+        ["stack/sq-t8-lr1e2", "stack/sq-t8-lr1e2-s1"],
+        ["stack/scratch-lr3", "stack/scratch-lr3-s1"],
+    ),
+]
+
+# Table A at the defaults: the study's lr-3e-3 chain, lift -> can -> square, and FFT's square arm
+# (everything fine-tuned from the same stage-2 policy), one row per recorded length of the square stage
+CHAIN = ("lift/lr3", "can/chain-lr3")
+SQUARE_ARMS = [
+    ("SDP (continual)", "square/chain-lr3-6k"),
+    ("FFT (fine-tune all)", "square/fft-lr3-6k"),
+    ("SDP (continual)", "square/chain-lr3-12k"),
+    ("FFT (fine-tune all)", "square/fft-lr3-12k"),
 ]
 
 
@@ -79,6 +97,27 @@ def _share(rec: dict[str, Any]) -> str:
 
 def _wall(rec: dict[str, Any]) -> float | None:
     return (rec.get("train") or {}).get("wall_s")
+
+
+def table_a(units: dict[str, Any]) -> list[str]:
+    """Table A's rows at the defaults, for each square arm recorded on top of the recorded chain."""
+    lift, can = (units.get(u, {}) for u in CHAIN)
+    if "final" not in lift or "final" not in can:
+        return []
+    lines = [
+        "| Method | Square steps | S1: lift | S2: lift | S2: can | S3: lift | S3: can | S3: square |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    s2_lift = can.get("old", {}).get("lift")
+    for method, name in SQUARE_ARMS:
+        sq = units.get(name, {})
+        if "final" not in sq:
+            continue
+        old = sq.get("old", {})
+        cells = [lift["final"], s2_lift, can["final"], old.get("lift"), old.get("can"), sq["final"]]
+        row = " | ".join(cell(c) for c in cells)
+        lines.append(f"| {method} | {sq['unit']['steps']} | {row} |")
+    return lines if len(lines) > 2 else []
 
 
 def table_b(units: dict[str, Any]) -> list[str]:
@@ -168,7 +207,22 @@ def transfer_section(path: Path = RESULTS, steps_path: Path = STAGE_STEPS) -> li
     if not path.exists():
         return []
     units: dict[str, Any] = json.loads(path.read_text())["units"]
-    out = [
+    out = []
+    rows_a = table_a(units)
+    if rows_a:
+        out += [
+            "## Table A at the defaults: square in the continual chain (issue 12, Deliver 3)",
+            "",
+            "From `benchmarks/transfer_study.py`: lift (`lift/lr3`, 3000 steps) -> can (`can/chain-lr3`,",
+            "3000 steps) -> square, every stage at the default lr 3e-3 on 100 default demos per task, 50",
+            "episodes per cell on seeds disjoint from the demos'. FFT's arm fine-tunes every parameter on",
+            "square from the same stage-2 policy, so its S1 and S2 cells are SDP's. The success curves of",
+            "the square stages are in the diagnosis section below.",
+            "",
+            *rows_a,
+            "",
+        ]
+    out += [
         "## Table B, the transfer study: the current design against training from scratch (issue 12)",
         "",
         "From `benchmarks/transfer_study.py` (in-library stages on the learn jobs' code path, 100 default",

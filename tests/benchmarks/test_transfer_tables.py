@@ -76,3 +76,34 @@ def test_stack_arms_are_pooled_over_seeds_only_when_all_are_recorded(tmp_path: P
     md = "\n".join(transfer_section(path, tmp_path / "absent.json"))
     line = next(ln for ln in md.splitlines() if "pooled over seeds" in ln)
     assert "transfer 0.87 [0.79, 0.92] n=100, from scratch 0.89 [0.81, 0.94] n=100" in line  # 87/100, 89/100
+
+
+def test_table_a_at_the_defaults_reads_each_stage_and_its_earlier_tasks(tmp_path: Path) -> None:
+    def with_old(rec: dict, **old: int) -> dict:
+        rec["old"] = {t: {**rec["final"], "success_rate": k / 50, "successes": k} for t, k in old.items()}
+        return rec
+
+    units = {
+        "lift/lr3": _unit("lift/lr3", "base", 3000, 50),
+        "can/chain-lr3": with_old(_unit("can/chain-lr3", "continual", 3000, 46, parent="lift/lr3"), lift=50),
+        "square/chain-lr3-12k": with_old(
+            _unit("square/chain-lr3-12k", "continual", 12000, 30, parent="can/chain-lr3"), lift=50, can=46
+        ),
+        "square/fft-lr3-12k": with_old(
+            _unit("square/fft-lr3-12k", "fft", 12000, 35, parent="can/chain-lr3"), lift=0, can=1
+        ),
+    }
+    path = tmp_path / "study.json"
+    path.write_text(json.dumps({"units": units}))
+    rows = [
+        ln for ln in transfer_section(path, tmp_path / "absent.json") if ln.startswith(("| SDP", "| FFT"))
+    ]
+    assert rows == [
+        "| SDP (continual) | 12000 | 1.00 [0.10, 0.90] n=50 | 1.00 [0.10, 0.90] n=50 | 0.92 [0.10, 0.90] n=50 | "
+        "1.00 [0.10, 0.90] n=50 | 0.92 [0.10, 0.90] n=50 | 0.60 [0.10, 0.90] n=50 |",
+        "| FFT (fine-tune all) | 12000 | 1.00 [0.10, 0.90] n=50 | 1.00 [0.10, 0.90] n=50 | 0.92 [0.10, 0.90] n=50 | "
+        "0.00 [0.10, 0.90] n=50 | 0.02 [0.10, 0.90] n=50 | 0.70 [0.10, 0.90] n=50 |",
+    ]
+    del units["can/chain-lr3"]  # no chain recorded: no Table A
+    path.write_text(json.dumps({"units": units}))
+    assert not any("Table A" in ln for ln in transfer_section(path, tmp_path / "absent.json"))
