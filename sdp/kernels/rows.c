@@ -9,7 +9,8 @@
    is summed over the input dimension in ascending order with the same instruction sequence,
    whatever else is in the batch. Rows that share an expert are computed together in tiles of up
    to TR rows (the expert's weights are read once per tile, not once per row); the tile height
-   changes how many rows share a weight load, never a row's own operations. So a row's result
+   changes how many rows share a weight load, never a row's own operations (a lone row takes two
+   column blocks at a time, for more independent FMA chains: the same operations per element). So a row's result
    depends on that row and its expert only: a micro-batched request returns what it returns alone.
 
    Plain C11 with GCC vector extensions (no torch headers): sdp/kernels/__init__.py compiles it
@@ -69,10 +70,35 @@ static inline __attribute__((always_inline)) void tile_linear_n(const int tr, co
     }
 }
 
+/* One row, two column blocks at a time: 2 * NV accumulators instead of NV, so that the row's FMA
+   chains are not bound by the FMA latency (with NV = 4 chains, a lone row ran at half the FMA rate).
+   Each output element gets the same operations as in tile_linear_n, so the same bits. */
+static void row_linear(const float *in, const float *wp, const float *bias, int64_t n_in, int64_t nb,
+                       float *out) {
+    int64_t b = 0;
+    for (; b + 2 <= nb; b += 2) {
+        const float *w0 = wp + b * n_in * JB, *w1 = w0 + n_in * JB;
+        vf acc[2 * NV];
+        for (int v = 0; v < 2 * NV; v++) acc[v] = (vf){0};
+        for (int64_t i = 0; i < n_in; i++) {
+            vf xb = NEGZ + in[i];
+            for (int v = 0; v < NV; v++) acc[v] += xb * vload(w0 + i * JB + v * LANES);
+            for (int v = 0; v < NV; v++) acc[NV + v] += xb * vload(w1 + i * JB + v * LANES);
+        }
+        for (int v = 0; v < 2 * NV; v++)
+            vstore(out + b * JB + v * LANES, acc[v] + vload(bias + b * JB + v * LANES));
+    }
+    if (b < nb) {
+        const float *const one_in[TR] = {in};
+        float *const one_out[TR] = {out + b * JB};
+        tile_linear_n(1, one_in, wp + b * n_in * JB, bias + b * JB, n_in, nb - b, one_out);
+    }
+}
+
 static void tile_linear(int tr, const float *const in[TR], const float *wp, const float *bias, int64_t n_in,
                         int64_t nb, float *const out[TR]) {
     switch (tr) { /* one specialisation per tile height, so the accumulators stay in registers */
-        case 1: tile_linear_n(1, in, wp, bias, n_in, nb, out); break;
+        case 1: row_linear(in[0], wp, bias, n_in, nb, out[0]); break;
         case 2: tile_linear_n(2, in, wp, bias, n_in, nb, out); break;
         case 3: tile_linear_n(3, in, wp, bias, n_in, nb, out); break;
         default: tile_linear_n(TR, in, wp, bias, n_in, nb, out); break;
