@@ -151,6 +151,8 @@ def throughput(base: str, task: str, n: int, clients: int) -> loadgen.Run:
     """n requests over `clients` keep-alive connections, each sending its share back to back
     (1: one at a time), from the lean load generator (bodies encoded before the clock starts)."""
     per = n // clients
+    if per == 0:
+        raise ValueError(f"{n} requests cannot be spread over {clients} clients")
     bodies = [loadgen.encode_post(base, f"/policy/{task}/act", obs_body(i)) for i in range(per * clients)]
     return loadgen.run(base, [bodies[k * per : (k + 1) * per] for k in range(clients)])
 

@@ -31,6 +31,7 @@
 from __future__ import annotations
 
 import asyncio
+import logging
 import queue
 import secrets
 import threading
@@ -56,6 +57,8 @@ from service.outages import RETRY_AFTER_S, RegistryUnavailable, first_line, is_d
 from service.registry import Registry
 from service.schemas import SEED_MAX
 from service.settings import Settings
+
+log = logging.getLogger(__name__)
 
 ALIAS_READ_TIMEOUT_S = 2.0  # an alias read slower than this is an outage: cached tasks serve on
 
@@ -152,15 +155,18 @@ class Batcher:
             if self._closed:  # a late request to an evicted policy: serve it, then stop again
                 self._q.put(None)
             if self._live == 0:
-                n = 1 if self._closed else self.threads
-                for i in range(n):
-                    name = f"sdp-batcher-{self.task}" + (f"-{i}" if n > 1 else "")
-                    threading.Thread(target=self._run, name=name, daemon=True).start()
-                self._live = n
+                self._start(1 if self._closed else self.threads)
         return req.future
 
+    def _start(self, n: int) -> None:
+        """Start n threads (under the lock, with none live)."""
+        for i in range(n):
+            name = f"sdp-batcher-{self.task}" + (f"-{i}" if n > 1 else "")
+            threading.Thread(target=self._run, name=name, daemon=True).start()
+            self._live += 1
+
     def close(self) -> None:
-        """Finish what is queued, then stop the thread."""
+        """Finish what is queued, then stop the threads."""
         with self._lock:
             self._closed = True
             self._q.put(None)
@@ -197,6 +203,16 @@ class Batcher:
             return True
 
     def _run(self) -> None:
+        try:
+            self._serve()
+        except BaseException:
+            with self._lock:  # this thread is gone: what is queued must not wait for it
+                self._live -= 1
+                if self._live == 0 and not self._q.empty():
+                    self._start(1)
+            raise
+
+    def _serve(self) -> None:
         # A new thread's OpenMP pool starts at its default size (the core count); torch resizes it to
         # its own setting only at the thread's first parallel_for. A matmul before that would run with
         # another thread count than every later one, and round differently: size it first.
@@ -224,13 +240,17 @@ class Batcher:
             for r in batch:
                 r.future.set_exception(e)
             return
+        seconds = time.perf_counter() - t0
         with self._lock:
             self.batches += 1
             self.largest_batch = max(self.largest_batch, len(batch))
-        if self.observe is not None:
-            self.observe(len(batch), time.perf_counter() - t0)
         for i, r in enumerate(batch):
             r.future.set_result(actions[i])
+        if self.observe is not None:
+            try:
+                self.observe(len(batch), seconds)
+            except Exception:  # metrics must not take the batcher down: its requests are answered
+                log.exception("recording a batch of %s failed", self.task)
 
 
 @dataclass

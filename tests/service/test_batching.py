@@ -156,3 +156,22 @@ def test_two_batcher_threads_compute_two_batches_at_once_each_row_as_alone(popul
         time.sleep(0.01)
     late = batcher.submit(*reqs[0]).result(timeout=30)  # a late request still gets its answer
     assert torch.equal(late, got[0])
+
+
+def test_a_failing_metrics_callback_neither_loses_answers_nor_stops_the_batcher(populated: Registry) -> None:
+    policy, _ = populated.task_policy("a")
+    reqs = random_requests(policy, "a", 2, seed=2)
+
+    def observe(n: int, seconds: float) -> None:
+        raise RuntimeError("the metrics backend is broken")
+
+    batcher = Batcher(policy, "a", max_batch=4, observe=observe)
+    try:
+        first = batcher.submit(*reqs[0]).result(timeout=30)
+        second = batcher.submit(*reqs[1]).result(timeout=30)  # the same thread, still serving
+    finally:
+        batcher.close()
+    with torch.inference_mode():
+        assert torch.equal(policy.predict_action(reqs[0][0], "a", noise=reqs[0][1])[0], first)
+        assert torch.equal(policy.predict_action(reqs[1][0], "a", noise=reqs[1][1])[0], second)
+    assert batcher.batches == 2
