@@ -405,10 +405,20 @@ def _units() -> list[Unit]:
     # Session 11: the 6000-step curve was still rising (0.10, 0.20, 0.35 at 1500-4500, 0.34 at 6000),
     # so both arms again at 12,000 steps, a point every 3000.
     for name, stage, n_square, why in (
-        ("square/chain-lr3-6k", "continual", 6000, "continual square after can/chain-lr3, defaults, 6000 steps"),
+        (
+            "square/chain-lr3-6k",
+            "continual",
+            6000,
+            "continual square after can/chain-lr3, defaults, 6000 steps",
+        ),
         ("square/fft-lr3-6k", "fft", 6000, "fine-tune everything on square from can/chain-lr3, 6000 steps"),
         ("square/chain-lr3-12k", "continual", 12000, "continual square after can/chain-lr3, 12,000 steps"),
-        ("square/fft-lr3-12k", "fft", 12000, "fine-tune everything on square from can/chain-lr3, 12,000 steps"),
+        (
+            "square/fft-lr3-12k",
+            "fft",
+            12000,
+            "fine-tune everything on square from can/chain-lr3, 12,000 steps",
+        ),
     ):
         u.append(
             Unit(
