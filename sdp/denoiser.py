@@ -10,6 +10,7 @@ robots. Everything else here is the shared trunk.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor, nn
@@ -21,6 +22,9 @@ from sdp.kernels.step import BlockWeights, DenoiseStep
 from sdp.moe import COUNTER, MoELayer, RoutingRecord
 from sdp.nn import Attention, Linear, Mish, SinusoidalPosEmb
 from sdp.vision import CameraEncoder, TaskVision
+
+if TYPE_CHECKING:
+    from sdp.diffusion import NoiseSchedule
 
 
 class ActionProjection(nn.Module):
@@ -409,6 +413,20 @@ class Denoiser(nn.Module):
         state = self.__dict__.copy()
         state["_time_kv"], state["_native"] = {}, {}
         return state
+
+    def native_chunk(
+        self, sample: Tensor, cond: Condition, schedule: NoiseSchedule, num_inference_steps: int
+    ) -> Tensor | None:
+        """Inference: every DDIM step of the chunk from the initial noise `sample` in one native call
+        (DenoiseStep.chunk), where the fused step builds and no routing is recorded; else None (the
+        caller loops over `step` and NoiseSchedule.ddim_step, which compute the same bits)."""
+        if cond.native is None or cond.record is not None:
+            return None
+        coef = schedule.ddim_coefficients(num_inference_steps)
+        x = cond.native.chunk(sample, cond.mem_kv, coef, schedule.clip_sample)
+        for _ in cond.mem_kv:
+            COUNTER.add(sample.shape[0] * sample.shape[1] * cond.native.n_routed, self.cfg.top_k)
+        return x
 
     def step(self, sample: Tensor, i: int, cond: Condition) -> Tensor:
         """Inference: the predicted noise (B, H, Da) for sample (B, H, Da) at the chunk's i-th step;

@@ -39,6 +39,7 @@ class NoiseSchedule:
         self.T = num_train_timesteps
         self.clip_sample = clip_sample
         self.alphas_cumprod = torch.cumprod(1.0 - make_betas(num_train_timesteps, schedule), dim=0)  # (T,)
+        self._coef: dict[int, Tensor] = {}  # ddim_coefficients per step count (read-only once made)
 
     def add_noise(self, x0: Tensor, noise: Tensor, t: Tensor) -> Tensor:
         """Forward process q(x_t | x_0): x0, noise (B, ...), t (B,) integer steps."""
@@ -49,6 +50,22 @@ class NoiseSchedule:
     def ddim_timesteps(self, num_inference_steps: int) -> list[int]:
         step = self.T // num_inference_steps
         return [i * step for i in range(num_inference_steps)][::-1]
+
+    def ddim_coefficients(self, num_inference_steps: int) -> Tensor:
+        """(steps, 4) float32, in `ddim_timesteps` order: sqrt(1 - ac_t), sqrt(ac_t), sqrt(ac_prev),
+        sqrt(1 - ac_prev), the scalars `ddim_step` multiplies and divides by (as torch rounds a
+        Python scalar for a float32 tensor), for the native chunk (sdp.kernels.step)."""
+        hit = self._coef.get(num_inference_steps)
+        if hit is not None:
+            return hit
+        rows = []
+        for t in self.ddim_timesteps(num_inference_steps):
+            prev = t - self.T // num_inference_steps
+            ac_t = float(self.alphas_cumprod[t])
+            ac_prev = float(self.alphas_cumprod[prev]) if prev >= 0 else 1.0
+            rows.append([math.sqrt(1 - ac_t), math.sqrt(ac_t), math.sqrt(ac_prev), math.sqrt(1 - ac_prev)])
+        coef = self._coef[num_inference_steps] = torch.tensor(rows, dtype=torch.float32)
+        return coef
 
     def ddim_step(self, eps: Tensor, t: int, x: Tensor, num_inference_steps: int) -> Tensor:
         """One deterministic DDIM step (eta = 0) from x_t to x_{t - T/S}."""

@@ -207,9 +207,13 @@ class SparseDiffusionPolicy(nn.Module):
         x = noise.to(o.device, torch.float32)  # (B, H, Da)
         steps = self.schedule.ddim_timesteps(cfg.num_inference_steps)
         cond = self.denoiser.condition(o, task, steps, record, images)  # the memory, once for all steps
-        for i, t in enumerate(steps):
-            eps = self.denoiser.step(x, i, cond)
-            x = self.schedule.ddim_step(eps, t, x, cfg.num_inference_steps)
+        chunk = self.denoiser.native_chunk(x, cond, self.schedule, cfg.num_inference_steps)
+        if chunk is not None:  # every step in one native call, the same bits as the loop below
+            x = chunk
+        else:
+            for i, t in enumerate(steps):
+                eps = self.denoiser.step(x, i, cond)
+                x = self.schedule.ddim_step(eps, t, x, cfg.num_inference_steps)
         actions = self.normalizers[task].unnormalize_action(x)  # (B, H, Da)
         start = cfg.n_obs_steps - 1
         return actions[:, start : start + cfg.n_action_steps]

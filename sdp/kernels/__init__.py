@@ -6,7 +6,8 @@
   `attention` and `linear_rows` (x @ W + b) are its parts, and `linear_rows` serves sdp.nn.Linear.
 - `step.DenoiseStep`: a whole denoising step (every decoder block and the head) in one call, made
   by sdp.denoiser.Denoiser.native_step and kept per task until a weight changes: the per-op Python
-  and dispatch overhead between the kernels above was half of a batch-1 chunk (issue 17).
+  and dispatch overhead between the kernels above was half of a batch-1 chunk (issue 17). Its
+  `chunk` runs every step of a chunk and the DDIM updates between them in one call.
 
 Each computes every row on its own with a fixed sequence of operations, so a row's result never
 depends on the other rows of the batch: the exactness that micro-batched serving promises holds by
@@ -53,6 +54,7 @@ CALLS = {
     "attention": 0,
     "attention_block": 0,
     "denoise_step": 0,
+    "denoise_chunk": 0,
 }
 KINDS = ("moe", "linear", "attention", "step")
 

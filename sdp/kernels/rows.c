@@ -477,3 +477,45 @@ done:
     free(x), free(h), free(t), free(a), free(ar), free(probs), free(idx), free(gate);
     return rc;
 }
+
+/* ---- a whole chunk: every DDIM step in one call -------------------------------------------------
+
+   sdp.diffusion.NoiseSchedule.ddim_step (eta = 0) as torch computes it: each product, difference
+   and quotient rounded to float32 on its own (no FMA contraction here), a true division, then the
+   clamp, so the same bits as the torch loop. coef: sqrt(1 - ac_t), sqrt(ac_t), sqrt(ac_prev),
+   sqrt(1 - ac_prev), each rounded to float32 as torch rounds a Python scalar. */
+__attribute__((optimize("fp-contract=off"))) static void ddim_update(float *x, const float *eps, int64_t n,
+                                                                      const float *coef, int clip) {
+    const float a = coef[0], b = coef[1], c = coef[2], e = coef[3];
+    for (int64_t j = 0; j < n; j++) {
+        float t = a * eps[j];
+        float x0 = (x[j] - t) / b;
+        if (clip) x0 = x0 < -1.0f ? -1.0f : (x0 > 1.0f ? 1.0f : x0);
+        float u = c * x0, v = e * eps[j];
+        x[j] = u + v;
+    }
+}
+
+/* x (B, T, Da) in: the initial noise; out: the denoised sample. Step i runs sdp_denoise_step with
+   the blocks' cross-attention keys and values mem_kv[i * n_layer + layer], then the DDIM update with
+   coef[4 i : 4 i + 4]. s->sample and s->eps are ignored (this call's own buffers). Returns 0, or -1. */
+int sdp_denoise_chunk(const sdp_step *s, const sdp_block *blocks, int64_t n_steps, const float *const *mem_kv,
+                      const float *coef, int clip, float *x) {
+    int64_t n = s->B * s->T * s->head.n_out, L = s->n_layer;
+    float *eps = malloc((size_t)(n ? n : 1) * sizeof *eps);
+    sdp_block *blk = malloc((size_t)(L ? L : 1) * sizeof *blk);
+    int rc = -1;
+    if (!eps || !blk) goto done;
+    memcpy(blk, blocks, (size_t)L * sizeof *blk);
+    sdp_step st = *s;
+    st.sample = x, st.eps = eps;
+    for (int64_t i = 0; i < n_steps; i++) {
+        for (int64_t l = 0; l < L; l++) blk[l].mem_kv = mem_kv[i * L + l];
+        if (sdp_denoise_step(&st, blk)) goto done;
+        ddim_update(x, eps, n, coef + 4 * i, clip);
+    }
+    rc = 0;
+done:
+    free(eps), free(blk);
+    return rc;
+}

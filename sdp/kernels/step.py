@@ -52,6 +52,16 @@ class _Step(ctypes.Structure):
 
 
 @functools.cache
+def _denoise_chunk() -> ctypes._CFuncPtr:
+    """rows.c's sdp_denoise_chunk: every DDIM step of a chunk in one call."""
+    lib = kernels._lib()
+    assert lib is not None, "native kernels are not available (see sdp.kernels.available)"
+    fn = lib.sdp_denoise_chunk
+    fn.argtypes = [ctypes.POINTER(_Step), ctypes.POINTER(_Block), _I, _P, _P, ctypes.c_int, _P]
+    return fn
+
+
+@functools.cache
 def _denoise_step() -> ctypes._CFuncPtr:
     """rows.c's sdp_denoise_step with its argument types (the structs above)."""
     lib = kernels._lib()
@@ -98,7 +108,7 @@ class DenoiseStep:
         renormalize: bool,
         ln_eps: float,
     ):
-        self._fn = _denoise_step()
+        self._fn, self._chunk = _denoise_step(), _denoise_chunk()
         c = lambda t: t.detach().float().contiguous()  # noqa: E731
         self._keep: list[object] = [action_in, head]  # everything the pointers point into
         keep = self._keep.append
@@ -166,3 +176,27 @@ class DenoiseStep:
             raise RuntimeError("sdp_denoise_step failed: out of memory")
         kernels.CALLS["denoise_step"] += 1
         return eps, routing
+
+    def chunk(self, sample: Tensor, mem_kv: list[list[Tensor]], coef: Tensor, clip: bool) -> Tensor:
+        """Every step of a chunk in one native call: from the initial noise sample (B, T, Da), with
+        each step's cross-attention keys and values per block (mem_kv[step][block], (B, S, 2d)) and
+        its DDIM coefficients (coef (steps, 4), NoiseSchedule.ddim_coefficients), the denoised
+        sample. The same bits as `__call__` per step followed by NoiseSchedule.ddim_step."""
+        x = sample.float().contiguous().clone()
+        steps = len(mem_kv)
+        kvs = [kv.float().contiguous() for per_step in mem_kv for kv in per_step]
+        ptrs = (ctypes.c_void_p * len(kvs))(*(kv.data_ptr() for kv in kvs))
+        coef = coef.float().contiguous()
+        blocks = (_Block * len(self.blocks))()
+        ctypes.memmove(blocks, self.blocks, ctypes.sizeof(blocks))
+        for cb, kv in zip(blocks, kvs):  # the first step's: S is the same at every step
+            cb.S = kv.shape[1]
+        s = _Step()
+        ctypes.memmove(ctypes.byref(s), ctypes.byref(self.step), ctypes.sizeof(s))
+        s.B = x.shape[0]
+        rc = self._chunk(ctypes.byref(s), blocks, steps, ptrs, coef.data_ptr(), int(clip), x.data_ptr())
+        if rc != 0:
+            raise RuntimeError("sdp_denoise_chunk failed: out of memory")
+        kernels.CALLS["denoise_step"] += steps
+        kernels.CALLS["denoise_chunk"] += 1
+        return x

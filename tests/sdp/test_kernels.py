@@ -222,6 +222,33 @@ def test_fused_step_equals_the_per_layer_path(kind: str, task: str, monkeypatch:
     assert not torch.equal(fused, pol.predict_action(obs, task, generator=torch.Generator().manual_seed(4)))
 
 
+@pytest.mark.parametrize(
+    ("kind", "task"), [("sdp", "a"), ("sdp-transfer", "b"), ("dense", "a")], ids=["sdp", "transfer", "dense"]
+)
+def test_the_whole_chunk_in_one_call_equals_the_step_loop_bit_for_bit(
+    kind: str, task: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """sdp_denoise_chunk (every DDIM step and its update in C) returns the bits of the Python loop of
+    fused steps and NoiseSchedule.ddim_step in torch, at batches 1 and 5."""
+    from sdp.denoiser import Denoiser
+
+    torch.manual_seed(0)
+    pol = _trained(
+        TCDPolicy(ModelConfig()) if kind == "dense" else SparseDiffusionPolicy(ModelConfig()),
+        kind == "sdp-transfer",
+    )
+    for B in (1, 5):
+        obs = {k: torch.randn(B, pol.cfg.n_obs_steps, d) for k, d in pol.tasks[task].obs_dims.items()}
+        before = dict(kernels.CALLS)
+        chunk = pol.predict_action(obs, task, generator=torch.Generator().manual_seed(B))
+        assert kernels.CALLS["denoise_chunk"] - before["denoise_chunk"] == 1
+        assert kernels.CALLS["denoise_step"] - before["denoise_step"] == pol.cfg.num_inference_steps
+        with monkeypatch.context() as m:
+            m.setattr(Denoiser, "native_chunk", lambda *a, **k: None)
+            loop = pol.predict_action(obs, task, generator=torch.Generator().manual_seed(B))
+        assert torch.equal(chunk, loop)
+
+
 def test_fused_step_records_the_routing_of_every_step_and_layer(monkeypatch: pytest.MonkeyPatch) -> None:
     torch.manual_seed(0)
     pol = _trained(SparseDiffusionPolicy(ModelConfig()))
