@@ -11,6 +11,7 @@ import torch
 from fastapi.testclient import TestClient
 
 from service.registry import Registry
+from service.schemas import ActResponse
 
 
 def history(client: TestClient, task: str, fill: float = 0.1) -> dict[str, Any]:
@@ -24,6 +25,7 @@ def test_act_returns_a_chunk_and_is_deterministic_per_seed(populated: Registry, 
     r = client.post("/policy/a/act", json={"obs": obs, "seed": 3})
     assert r.status_code == 200, r.text
     body = r.json()
+    assert ActResponse.model_validate(body).model_dump() == body  # the documented shape, nothing else
     assert body["task"] == "a" and body["version"] == 1 and body["seed"] == 3
     assert len(body["actions"]) == 8 and all(len(a) == 7 for a in body["actions"])
     again = client.post("/policy/a/act", json={"obs": obs, "seed": 3}).json()
