@@ -64,7 +64,28 @@ def speed_section(folder: Path = RESULTS) -> list[str]:
         met = "—" if ok is None else ("yes" if ok(value) else "no")
         out.append(f"| {label} | {value:.2f} | {goal} | {met} | `{name}`, {_machine(runs[name])} |")
     out += ["", "Commands: " + "; ".join(f"`{COMMANDS[n]}`" for n in runs), ""]
+    sv = (runs.get("serving") or {}).get("medians") or {}
+    if "serial_rps" in sv and "http_p50_httpx_s" in sv:
+        out += [
+            f"Serving, the medians behind those ratios: /act p50 {sv['http_p50_s'] * 1e3:.2f} ms against"
+            f" {sv['inproc_p50_s'] * 1e3:.2f} ms in-process (from httpx, {sv['http_p50_httpx_s'] * 1e3:.2f} ms);"
+            f" {sv['serial_rps']:.0f} requests/s one at a time, {sv['concurrent_rps']:.0f} with"
+            f" {runs['serving']['config']['clients']} clients. The load generator (benchmarks/loadgen.py)"
+            f" used {sv['serial_client_core_ms']:.2f} and {sv['concurrent_client_core_ms']:.2f} core-ms a"
+            " request of the same 2 cores.",
+            "",
+        ]
     md = runs.get("moe_dispatch")
+    bound = (md or {}).get("memory_bound_ms", {}).get("sdp-64")
+    sdp8 = {r["model"]: r["ms"] for r in (md or {}).get("rows", [])}.get("sdp-8")
+    if bound and sdp8:
+        out += [
+            f"P1's floor on this host: at batch 1, sdp-64 must read its experts' weights, {bound:.2f} ms at"
+            f" the measured read bandwidth ({md['read_bandwidth_gbs']:.1f} GB/s), so pool 64 ÷ pool 8 is at"
+            f" least {bound:.2f} / {sdp8:.2f} = **{bound / sdp8:.2f}** while sdp-8 takes {sdp8:.2f} ms; 1.05"
+            " needs fewer bytes per expert (fp32 weights today).",
+            "",
+        ]
     if md:
         rows = {r["model"]: r["ms"] for r in md.get("rows", [])}
         steps = [k for k in rows if k.startswith("sdp-8 ")] + ["sdp-8"]

@@ -16,6 +16,8 @@ def test_the_section_marks_each_goal_from_the_recorded_ratios(tmp_path: Path) ->
                 "machine": machine,
                 "ratios": {"pool_64_over_8": 1.5, "sdp8_over_dense": 1.1, "sdp8_over_flop_bound": 3.4},
                 "rows": [{"model": "sdp-8 torch", "ms": 60.0}, {"model": "sdp-8", "ms": 7.5}],
+                "memory_bound_ms": {"sdp-8": 4.0, "sdp-64": 9.0},
+                "read_bandwidth_gbs": 21.0,
             }
         )
     )
@@ -32,8 +34,36 @@ def test_the_section_marks_each_goal_from_the_recorded_ratios(tmp_path: Path) ->
     )
     assert "| torch | 60.00 |" in text and "| default (fused step) | 7.50 |" in text
     assert "HTTP" not in text  # no serving.json: its rows are left out, not invented
+    assert "is at least 9.00 / 7.50 = **1.20**" in text
     assert "`python benchmarks/moe_dispatch.py --rounds 10`" in text
 
 
 def test_no_recorded_run_gives_no_section(tmp_path: Path) -> None:
     assert speed_section(tmp_path) == []
+
+
+def test_the_serving_medians_are_quoted_with_the_load_generators_cost(tmp_path: Path) -> None:
+    medians = {
+        "inproc_p50_s": 0.006,
+        "http_p50_s": 0.0078,
+        "http_p50_httpx_s": 0.009,
+        "serial_rps": 128.0,
+        "concurrent_rps": 270.0,
+        "serial_client_core_ms": 0.2,
+        "concurrent_client_core_ms": 0.1,
+    }
+    (tmp_path / "serving.json").write_text(
+        json.dumps(
+            {
+                "machine": {"cpu": "AMD EPYC", "kernels": "native-vec-v2"},
+                "ratios": {"http_over_inproc_p50": 1.3, "concurrent_over_serial_throughput": 2.11},
+                "medians": medians,
+                "config": {"clients": 16},
+            }
+        )
+    )
+    text = "\n".join(speed_section(tmp_path))
+    assert "| P5 throughput, 16 clients ÷ serial, HTTP | 2.11 | ≥ 2.5 | no |" in text
+    assert "/act p50 7.80 ms against 6.00 ms in-process (from httpx, 9.00 ms)" in text
+    assert "128 requests/s one at a time, 270 with 16 clients" in text
+    assert "0.20 and 0.10 core-ms" in text
