@@ -424,8 +424,8 @@ class Denoiser(nn.Module):
             return None
         coef = schedule.ddim_coefficients(num_inference_steps)
         x = cond.native.chunk(sample, cond.mem_kv, coef, schedule.clip_sample)
-        for _ in cond.mem_kv:
-            COUNTER.add(sample.shape[0] * sample.shape[1] * cond.native.n_routed, self.cfg.top_k)
+        steps = len(cond.mem_kv)  # what `step` counts per step, for every step at once
+        COUNTER.add(steps * sample.shape[0] * sample.shape[1] * cond.native.n_routed, self.cfg.top_k)
         return x
 
     def step(self, sample: Tensor, i: int, cond: Condition) -> Tensor:

@@ -51,28 +51,29 @@ class NoiseSchedule:
         step = self.T // num_inference_steps
         return [i * step for i in range(num_inference_steps)][::-1]
 
-    def ddim_coefficients(self, num_inference_steps: int) -> Tensor:
-        """(steps, 4) float32, in `ddim_timesteps` order: sqrt(1 - ac_t), sqrt(ac_t), sqrt(ac_prev),
-        sqrt(1 - ac_prev), the scalars `ddim_step` multiplies and divides by (as torch rounds a
-        Python scalar for a float32 tensor), for the native chunk (sdp.kernels.step)."""
-        hit = self._coef.get(num_inference_steps)
-        if hit is not None:
-            return hit
-        rows = []
-        for t in self.ddim_timesteps(num_inference_steps):
-            prev = t - self.T // num_inference_steps
-            ac_t = float(self.alphas_cumprod[t])
-            ac_prev = float(self.alphas_cumprod[prev]) if prev >= 0 else 1.0
-            rows.append([math.sqrt(1 - ac_t), math.sqrt(ac_t), math.sqrt(ac_prev), math.sqrt(1 - ac_prev)])
-        coef = self._coef[num_inference_steps] = torch.tensor(rows, dtype=torch.float32)
-        return coef
-
-    def ddim_step(self, eps: Tensor, t: int, x: Tensor, num_inference_steps: int) -> Tensor:
-        """One deterministic DDIM step (eta = 0) from x_t to x_{t - T/S}."""
+    def _ddim_scalars(self, t: int, num_inference_steps: int) -> tuple[float, float, float, float]:
+        """sqrt(1 - ac_t), sqrt(ac_t), sqrt(ac_prev), sqrt(1 - ac_prev) of the DDIM step from t."""
         prev = t - self.T // num_inference_steps
         ac_t = float(self.alphas_cumprod[t])
         ac_prev = float(self.alphas_cumprod[prev]) if prev >= 0 else 1.0
-        x0 = (x - math.sqrt(1 - ac_t) * eps) / math.sqrt(ac_t)
+        return math.sqrt(1 - ac_t), math.sqrt(ac_t), math.sqrt(ac_prev), math.sqrt(1 - ac_prev)
+
+    def ddim_coefficients(self, num_inference_steps: int) -> Tensor:
+        """(steps, 4) float32, in `ddim_timesteps` order: the scalars `ddim_step` multiplies and
+        divides by (rounded to float32 as torch rounds a Python scalar for a float32 tensor), for the
+        native chunk (sdp.kernels.step)."""
+        hit = self._coef.get(num_inference_steps)
+        if hit is None:
+            rows = [
+                self._ddim_scalars(t, num_inference_steps) for t in self.ddim_timesteps(num_inference_steps)
+            ]
+            hit = self._coef[num_inference_steps] = torch.tensor(rows, dtype=torch.float32)
+        return hit
+
+    def ddim_step(self, eps: Tensor, t: int, x: Tensor, num_inference_steps: int) -> Tensor:
+        """One deterministic DDIM step (eta = 0) from x_t to x_{t - T/S}."""
+        a, b, c, d = self._ddim_scalars(t, num_inference_steps)
+        x0 = (x - a * eps) / b
         if self.clip_sample:
             x0 = x0.clamp(-1.0, 1.0)
-        return math.sqrt(ac_prev) * x0 + math.sqrt(1 - ac_prev) * eps
+        return c * x0 + d * eps

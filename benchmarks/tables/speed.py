@@ -76,18 +76,17 @@ def speed_section(folder: Path = RESULTS) -> list[str]:
             "",
         ]
     md = runs.get("moe_dispatch")
-    bound = (md or {}).get("memory_bound_ms", {}).get("sdp-64")
-    sdp8 = {r["model"]: r["ms"] for r in (md or {}).get("rows", [])}.get("sdp-8")
-    if bound and sdp8:
-        out += [
-            f"P1's floor on this host: at batch 1, sdp-64 must read its experts' weights, {bound:.2f} ms at"
-            f" the measured read bandwidth ({md['read_bandwidth_gbs']:.1f} GB/s), so pool 64 ÷ pool 8 is at"
-            f" least {bound:.2f} / {sdp8:.2f} = **{bound / sdp8:.2f}** while sdp-8 takes {sdp8:.2f} ms; 1.05"
-            " needs fewer bytes per expert (fp32 weights today).",
-            "",
-        ]
     if md:
         rows = {r["model"]: r["ms"] for r in md.get("rows", [])}
+        bound, sdp8 = md.get("memory_bound_ms", {}).get("sdp-64"), rows.get("sdp-8")
+        if bound and sdp8:
+            out += [
+                f"P1's floor on this host: at batch 1, sdp-64 must read its experts' weights, {bound:.2f} ms at"
+                f" the measured read bandwidth ({md['read_bandwidth_gbs']:.1f} GB/s), so pool 64 ÷ pool 8 is at"
+                f" least {bound:.2f} / {sdp8:.2f} = **{bound / sdp8:.2f}** while sdp-8 takes {sdp8:.2f} ms; 1.05"
+                " needs fewer bytes per expert (fp32 weights today).",
+                "",
+            ]
         steps = [k for k in rows if k.startswith("sdp-8 ")] + ["sdp-8"]
         out += [
             "What each change of the inference path bought on sdp-8 (ms per chunk, batch 1, one run):",
