@@ -9,6 +9,8 @@ Compares, in one run with interleaved rounds (this machine is shared and noisy),
   path before it (torch ops only, the memory recomputed every DDIM step), then the native MoE
   dispatch, native linear rows, the memory and cross-attention keys/values once per chunk, native
   attention, and the whole denoising step in one native call (sdp.kernels.step; = the default);
+- sdp-8, sdp-64 and dense with float16 expert (and dense FFN) weights (`SDP_EXPERT_DTYPE=float16`,
+  sdp.kernels.EXPERT_HALF): half the bytes a large pool reads per step;
 - the FLOP bound (the chunk's FLOPs at this machine's fp32 matmul peak, measured now) and a
   memory bound (the weight bytes a chunk must read, from the routing it really did, at this
   machine's single-core read bandwidth for a buffer larger than L2, measured now).
@@ -129,16 +131,23 @@ def read_bandwidth(mib: int = 64, seconds: float = 0.3) -> float:
     return a.numel() * 4 * n / (time.perf_counter() - t0)
 
 
-def chunk_bytes(pol: SparseDiffusionPolicy, obs: dict[str, torch.Tensor]) -> float:
+def chunk_bytes(pol: SparseDiffusionPolicy, obs: dict[str, torch.Tensor], half: bool = False) -> float:
     """Weight bytes one predict_action must read at least: every shared weight once per DDIM step,
-    and each step's distinct experts in each layer (from the routing of a real call) once."""
-    shared = sum(p.numel() for n, p in pol.denoiser.named_parameters() if ".banks." not in n) * 4
+    and each step's distinct experts in each layer (from the routing of a real call) once. `half`:
+    the experts' (and a dense model's FFN) matrices in float16, their biases in float32."""
     steps = pol.cfg.num_inference_steps
+
+    def nbytes(p: torch.Tensor) -> int:
+        return p.numel() * (2 if half and p.dim() >= 2 else 4)
+
+    named = list(pol.denoiser.named_parameters())
+    ffn = ".fc" if not pol.moe_layers else ".banks."  # dense FFN (sdp.baselines) or expert banks
+    shared = sum(p.numel() * 4 for n, p in named if ffn not in n)
     if not pol.moe_layers:
-        return float(shared * steps)
+        return float((shared + sum(nbytes(p) for n, p in named if ffn in n)) * steps)
     rec = RoutingRecord()
     pol.predict_action(obs, "t", generator=torch.Generator().manual_seed(0), record=rec)
-    per_expert = sum(p[0].numel() for p in pol.moe_layers[0].banks[0].parameters()) * 4
+    per_expert = sum(nbytes(p[0]) for p in pol.moe_layers[0].banks[0].parameters())
     experts = sum(len(c.unique()) for c in rec.choices) * per_expert  # one entry per (step, layer)
     return float(shared * steps + experts)
 
@@ -180,16 +189,18 @@ def main() -> None:
 
     pols = {f"sdp-{P}": make(SparseDiffusionPolicy, ModelConfig(n_experts=P)) for P in POOLS}
     pols["dense"] = make(TCDPolicy, ModelConfig())
-    # arm name -> (policy, dispatch: "sparse" | "all", native kinds, memory once)
-    arms: dict[str, tuple[SparseDiffusionPolicy, str, set[str], bool]] = {}
+    # arm name -> (policy, dispatch: "sparse" | "all", native kinds, memory once, float16 experts)
+    arms: dict[str, tuple[SparseDiffusionPolicy, str, set[str], bool, bool]] = {}
     for P in POOLS:
-        arms[f"sdp-{P}"] = (pols[f"sdp-{P}"], "sparse", native, True)
-        arms[f"all-experts-{P}"] = (pols[f"sdp-{P}"], "all", native, True)
-    arms["dense"] = (pols["dense"], "sparse", native, True)
+        arms[f"sdp-{P}"] = (pols[f"sdp-{P}"], "sparse", native, True, False)
+        arms[f"all-experts-{P}"] = (pols[f"sdp-{P}"], "all", native, True, False)
+    arms["dense"] = (pols["dense"], "sparse", native, True, False)
     for base in ("sdp-8", "sdp-64", "dense"):
         for name, kinds, once in ABLATION[:-1]:  # the last one is the default path, timed above
             if kinds <= native:
-                arms[f"{base} {name}"] = (pols[base], "sparse", kinds, once)
+                arms[f"{base} {name}"] = (pols[base], "sparse", kinds, once, False)
+        if "moe" in native:
+            arms[f"{base} f16"] = (pols[base], "sparse", native, True, True)
     obs = {k: torch.randn(1, 2, d) for k, d in OBS.items()}
     times: dict[str, list[float]] = {k: [] for k in arms}
     original, native_check = MoELayer._dispatch, MoELayer.__dict__["_native"]  # the staticmethod itself
@@ -199,11 +210,12 @@ def main() -> None:
     for _ in range(args.rounds):
         peaks.append(matmul_peak(0.3))
         bws.append(read_bandwidth())
-        for name, (pol, dispatch, kinds, once) in arms.items():
+        for name, (pol, dispatch, kinds, once, half) in arms.items():
             MoELayer._dispatch = compute_all_dispatch if dispatch == "all" else original  # type: ignore[method-assign]
             MoELayer._native = never_native if dispatch == "all" else native_check  # type: ignore[method-assign]
             MoELayer.inference_table = no_table if dispatch == "all" else table_of  # type: ignore[method-assign]
             kernels.ENABLED = set(kinds)
+            kernels.EXPERT_HALF = half
             g = torch.Generator().manual_seed(0)
             call = pol.predict_action if once else functools.partial(predict_stepwise, pol)
             call(obs, "t", generator=g)  # warm (packs weights for this arm's kernels)
@@ -215,16 +227,19 @@ def main() -> None:
     MoELayer._native = native_check  # type: ignore[method-assign]
     MoELayer.inference_table = table_of  # type: ignore[method-assign]
     kernels.ENABLED = native
+    kernels.EXPERT_HALF = False
 
     med = {k: statistics.median(v) for k, v in times.items()}
     peak, bw = statistics.median(peaks), statistics.median(bws)
     flops = chunk_flops(ModelConfig(), sum(OBS.values()))
     bound = flops / peak
     mem_bound = {k: chunk_bytes(p, obs) / bw for k, p in pols.items()}
+    mem_bound.update({f"{k} f16": chunk_bytes(p, obs, half=True) / bw for k, p in pols.items()})
     rows = []
     for name, t in med.items():
         base = name.split()[0]
-        roof = max(bound, mem_bound[base]) if not name.startswith("all-") else None
+        mem = mem_bound[f"{base} f16"] if name.endswith(" f16") else mem_bound[base]
+        roof = max(bound, mem) if not name.startswith("all-") else None
         rows.append(
             {
                 "model": name,
@@ -245,6 +260,11 @@ def main() -> None:
     for base in ("sdp-8", "sdp-64", "dense"):
         if f"{base} torch" in med:
             ratios[f"{base}_torch_over_fast"] = med[f"{base} torch"] / med[base]
+    if "sdp-64 f16" in med:
+        ratios["pool_64_over_8_f16"] = med["sdp-64 f16"] / med["sdp-8 f16"]
+        ratios["sdp8_over_dense_f16"] = med["sdp-8 f16"] / med["dense f16"]
+        for base in ("sdp-8", "sdp-64", "dense"):
+            ratios[f"{base}_f16_over_f32"] = med[f"{base} f16"] / med[base]
     if "sdp-64 torch" in med and "sdp-8 torch" in med:
         ratios["pool_64_over_8_torch"] = med["sdp-64 torch"] / med["sdp-8 torch"]
         ratios["sdp8_over_dense_torch"] = med["sdp-8 torch"] / med["dense torch"]
@@ -262,7 +282,8 @@ def main() -> None:
     print(
         f"fp32 matmul peak {peak / 1e9:.1f} GFLOP/s; chunk {flops / 1e6:.1f} MFLOP -> FLOP bound {bound * 1e3:.3f} ms; "
         f"read bandwidth {bw / 1e9:.1f} GB/s -> memory bound sdp-8 {mem_bound['sdp-8'] * 1e3:.2f} ms, "
-        f"sdp-64 {mem_bound['sdp-64'] * 1e3:.2f} ms, dense {mem_bound['dense'] * 1e3:.2f} ms\n"
+        f"sdp-64 {mem_bound['sdp-64'] * 1e3:.2f} ms, dense {mem_bound['dense'] * 1e3:.2f} ms; "
+        f"float16 experts: sdp-8 {mem_bound['sdp-8 f16'] * 1e3:.2f} ms, sdp-64 {mem_bound['sdp-64 f16'] * 1e3:.2f} ms\n"
     )
     print(
         "| model | ms / chunk | x dense | x FLOP bound | x max(FLOP, memory) bound |\n|---|---|---|---|---|"

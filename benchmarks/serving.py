@@ -22,7 +22,9 @@ Python caller on httpx is recorded too (`http_p50_httpx_s`).
 Two servers run side by side on 127.0.0.1: one on a registry holding only task t0, one on a registry
 where t1..t{N-1} were added as continual stages (the expert pool grows by 4 per layer each time).
 Policies are the default ModelConfig, trained for 2 steps (latency does not depend on the weights).
-Prints a Markdown table and writes benchmarks/results/serving.json.
+Prints a Markdown table and writes benchmarks/results/serving.json. `--expert-dtype float16` runs the
+servers and the in-process baseline with float16 expert weights (SDP_EXPERT_DTYPE, sdp.kernels) and
+writes serving_float16.json instead.
 """
 
 from __future__ import annotations
@@ -167,7 +169,16 @@ def main() -> None:
     ap.add_argument("--tasks", type=int, default=16, help="tasks in the larger registry")
     ap.add_argument("--repeats", type=int, default=3, help="interleaved rounds")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (server and in-process)")
+    ap.add_argument(
+        "--expert-dtype",
+        choices=("float32", "float16"),
+        default="float32",
+        help="expert weights of the native kernels, servers and in-process alike (SDP_EXPERT_DTYPE)",
+    )
     args = ap.parse_args()
+    os.environ["SDP_EXPERT_DTYPE"] = args.expert_dtype  # the servers inherit it
+    kernels.EXPERT_HALF = args.expert_dtype == "float16"
+    out = OUT if args.expert_dtype == "float32" else OUT.with_name(f"serving_{args.expert_dtype}.json")
     torch.set_num_threads(args.threads)
 
     tmp = Path(tempfile.mkdtemp(prefix="sdp-bench-serving-"))
@@ -292,9 +303,9 @@ def main() -> None:
             "load_avg_1m": os.getloadavg()[0],
         },
     }
-    OUT.parent.mkdir(parents=True, exist_ok=True)
-    OUT.write_text(json.dumps(result, indent=2))
-    print(f"\nwrote {OUT.relative_to(ROOT)}")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2))
+    print(f"\nwrote {out.relative_to(ROOT)}")
 
 
 if __name__ == "__main__":

@@ -36,7 +36,7 @@ class DenseFFN(nn.Module):
         if not kernels.available("step"):
             return None
         params = (self.fc1.weight, self.fc1.bias, self.fc2.weight, self.fc2.bias)
-        key = tuple((id(p), p._version) for p in params)
+        key = (*((id(p), p._version) for p in params), kernels.EXPERT_HALF)
         if self._packed is None or self._packed[0] != key:
             packed = kernels.pack_experts(*(p[None] for p in params))
             self._packed = (

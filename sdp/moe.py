@@ -304,7 +304,7 @@ class MoELayer(nn.Module):
         for bi, _, _ in self._plan(task):
             bank = self.banks[bi]
             params = (bank.w1, bank.b1, bank.w2, bank.b2)
-            key = tuple((id(p), p._version) for p in params)
+            key = (*((id(p), p._version) for p in params), kernels.EXPERT_HALF)
             hit = self._packed.get(id(bank))
             if hit is None or hit[0] != key:
                 hit = (key, kernels.pack_experts(*params))

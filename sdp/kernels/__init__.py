@@ -17,6 +17,12 @@ from outside the package index. The shared object is cached under $SDP_KERNEL_CA
 ~/.cache/sdp/kernels), keyed by the source, the flags, the compiler and this CPU's flags, since it
 is built with -march=native. ctypes releases the GIL during each call.
 
+Expert (and dense FFN) weights are read as float32, or as float16 with SDP_EXPERT_DTYPE=float16
+(`EXPERT_HALF`): half the bytes, which is what a large pool's batch-1 latency pays for. Each half
+weight is widened exactly where it is loaded, so the result is the float32 kernel's on the weights
+rounded to float16, bit for bit, and rows stay independent; the actions differ from float32's in
+their last bits (about 1e-3 of the weights' precision), so it is opt-in, and part of the kernel name.
+
 Without a compiler, or with SDP_NATIVE_KERNELS=0, `available()` is False and the layers run their
 torch paths instead (also exact, slower). SDP_NATIVE_KERNELS=moe,linear enables only those kinds
 ("step", the fused step, needs moe, linear and attention);
@@ -71,6 +77,18 @@ def _enabled_from_env() -> set[str]:
 ENABLED = _enabled_from_env()  # the kinds of layer that use their native kernel
 
 
+def _expert_half_from_env() -> bool:
+    value = os.environ.get("SDP_EXPERT_DTYPE", "float32").strip().lower()
+    if value in ("float16", "fp16", "half"):
+        return True
+    if value in ("", "float32", "fp32", "float"):
+        return False
+    raise ValueError(f"SDP_EXPERT_DTYPE must be float32 or float16, not {value!r}")
+
+
+EXPERT_HALF = _expert_half_from_env()  # expert weights packed as float16 for the native kernels
+
+
 def _compiler() -> str | None:
     cc = os.environ.get("CC") or (sysconfig.get_config_var("CC") or "cc").split()[0]
     return shutil.which(cc) or shutil.which("cc") or shutil.which("gcc")
@@ -117,7 +135,7 @@ def _lib() -> ctypes.CDLL | None:
         return None
     fn = lib.sdp_moe_rows
     fn.restype = ctypes.c_int
-    fn.argtypes = [ctypes.c_void_p] * 8 + [ctypes.c_int64] * 7
+    fn.argtypes = [ctypes.c_void_p] * 8 + [ctypes.c_int64] * 7 + [ctypes.c_int]
     lib.sdp_moe_block.restype = ctypes.c_int
     lib.sdp_linear_rows.restype = ctypes.c_int
     lib.sdp_linear_rows.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_int64] * 4
@@ -128,7 +146,7 @@ def _lib() -> ctypes.CDLL | None:
     lib.sdp_moe_layer.restype = ctypes.c_int
     lib.sdp_moe_layer.argtypes = (
         [ctypes.c_void_p] * 3 + [ctypes.c_int64] + [ctypes.c_void_p] * 7 + [ctypes.c_int64] * 3 + [ctypes.c_int]
-        + [ctypes.c_int64] * 4
+        + [ctypes.c_int64] * 4 + [ctypes.c_int]
     )  # fmt: skip
     lib.sdp_denoise_step.restype = ctypes.c_int  # its argtypes: sdp/kernels/step.py
     return lib
@@ -144,24 +162,30 @@ def available(kind: str = "moe") -> bool:
 
 
 def kernel_name() -> str:
-    """The inference kernels this process uses: 'native-<isa>-v1', with '[kinds]' when only some
-    are enabled, or 'torch'."""
+    """The inference kernels this process uses: 'native-<isa>-v2', '-f16' added with float16
+    experts, with '[kinds]' when only some are enabled, or 'torch'."""
     kinds = [k for k in KINDS if available(k)]
     if not kinds:
         return "torch"
     name = f"native-{'avx512' if 'avx512f' in _cpu_flags().split() else 'vec'}-{VERSION}"
+    name += "-f16" if EXPERT_HALF and ("moe" in kinds or "step" in kinds) else ""
     return name if len(kinds) == len(KINDS) else f"{name}[{','.join(kinds)}]"
 
 
 @dataclass(frozen=True)
 class PackedExperts:
     """E experts' weights in the kernel's layout: each matrix in column blocks of `block` floats,
-    (E, n_blocks, n_in, block), zero padded, so that the kernel reads a block as one stream."""
+    (E, n_blocks, n_in, block), zero padded, so that the kernel reads a block as one stream. The
+    matrices are float32 or float16 (`half`); the biases float32."""
 
     w1: Tensor  # (E, nb1, d, block)
     b1: Tensor  # (E, nb1 * block)
     w2: Tensor  # (E, nb2, h, block)
     b2: Tensor  # (E, nb2 * block)
+
+    @property
+    def half(self) -> bool:
+        return self.w1.dtype == torch.float16
 
     def addresses(self) -> Tensor:
         """(4, E) int64: where each expert's w1, b1, w2, b2 start."""
@@ -182,8 +206,14 @@ class ExpertTable:
     d: int
     h: int
 
+    @property
+    def half(self) -> bool:
+        return self.banks[0].half
+
     @classmethod
     def of(cls, banks: list[PackedExperts], d: int, h: int) -> ExpertTable:
+        if len({b.half for b in banks}) > 1:
+            raise ValueError("an expert table's banks must all be float32 or all float16")
         return cls(torch.cat([b.addresses() for b in banks], dim=1).contiguous(), tuple(banks), d, h)
 
 
@@ -195,14 +225,18 @@ def _pack(w: Tensor, b: Tensor, block: int) -> tuple[Tensor, Tensor]:
     return wp, F.pad(b.float(), (0, pad)).contiguous()
 
 
-def pack_experts(w1: Tensor, b1: Tensor, w2: Tensor, b2: Tensor) -> PackedExperts:
-    """w1 (E, d, h), b1 (E, h), w2 (E, h, d), b2 (E, d) -> the kernel's layout (a copy)."""
+def pack_experts(w1: Tensor, b1: Tensor, w2: Tensor, b2: Tensor, half: bool | None = None) -> PackedExperts:
+    """w1 (E, d, h), b1 (E, h), w2 (E, h, d), b2 (E, d) -> the kernel's layout (a copy), the
+    matrices as float16 when `half` (default: EXPERT_HALF)."""
     lib = _lib()
     assert lib is not None, "native kernels are not available (see sdp.kernels.available)"
     block = int(lib.sdp_moe_block())
+    half = EXPERT_HALF if half is None else half
     with torch.no_grad():
         w1p, b1p = _pack(w1.detach(), b1.detach(), block)
         w2p, b2p = _pack(w2.detach(), b2.detach(), block)
+        if half:
+            w1p, w2p = w1p.half(), w2p.half()
     return PackedExperts(w1p, b1p, w2p, b2p)
 
 
@@ -220,7 +254,7 @@ def moe_rows(x: Tensor, idx: Tensor, gate: Tensor, experts: ExpertTable) -> Tens
     C = e.addresses.shape[1]
     nb1, nb2 = e.banks[0].w1.shape[1], e.banks[0].w2.shape[1]
     rc = lib.sdp_moe_rows(x.data_ptr(), idx.data_ptr(), gate.data_ptr(), a, a + 8 * C, a + 16 * C, a + 24 * C,
-                          y.data_ptr(), N, K, C, d, e.h, nb1, nb2)  # fmt: skip
+                          y.data_ptr(), N, K, C, d, e.h, nb1, nb2, int(e.half))  # fmt: skip
     if rc != 0:
         raise RuntimeError("sdp_moe_rows failed: an expert index out of range, or out of memory")
     CALLS["moe_rows"] += 1
@@ -342,7 +376,7 @@ def moe_layer(
     rc = lib.sdp_moe_layer(
         x.data_ptr(), router.w.data_ptr(), router.b.data_ptr(), router.w.shape[0], a, a + 8 * C, a + 16 * C,
         a + 24 * C, y.data_ptr(), probs.data_ptr(), idx.data_ptr(), N, C, top_k, int(renormalize), d, experts.h,
-        nb1, nb2,
+        nb1, nb2, int(experts.half),
     )  # fmt: skip
     if rc != 0:
         raise RuntimeError("sdp_moe_layer failed: out of memory")

@@ -13,9 +13,18 @@
    column blocks at a time, for more independent FMA chains: the same operations per element). So a row's result
    depends on that row and its expert only: a micro-batched request returns what it returns alone.
 
-   Plain C11 with GCC vector extensions (no torch headers): sdp/kernels/__init__.py compiles it
-   on first use and calls it through ctypes with raw float32 pointers. */
+   Expert weights come as float32 or, when `half`, as IEEE float16 (sdp.kernels' SDP_EXPERT_DTYPE):
+   each half weight is widened to float32 exactly as it is loaded, and everything else (inputs,
+   biases, accumulators) stays float32. So a half expert computes what the float32 path computes
+   on its weights rounded to float16, bit for bit, with half the bytes to read: the batch-1 cost of
+   a large pool is the experts' weight traffic (issue 17).
 
+   Plain C11 with GCC vector extensions (no torch headers): sdp/kernels/__init__.py compiles it
+   on first use and calls it through ctypes with raw pointers. */
+
+#if defined(__F16C__) || defined(__AVX512F__)
+#include <immintrin.h>
+#endif
 #include <math.h>
 #include <stdint.h>
 #include <stdlib.h>
@@ -44,21 +53,59 @@ _Static_assert(TR >= 1 && TR <= 4, "tile_linear specialises tile heights 1 to 4"
 static inline vf vload(const float *p) { return *(const vf *)p; }
 static inline void vstore(float *p, vf v) { *(vf *)p = v; }
 
+/* LANES float16 values (IEEE binary16 bits) widened to float32: exact, whatever the instructions. */
+#if defined(__AVX512F__)
+static inline vf hload(const uint16_t *p) { return (vf)_mm512_cvtph_ps(_mm256_loadu_si256((const __m256i *)p)); }
+#elif defined(__F16C__) && LANES == 8
+static inline vf hload(const uint16_t *p) { return (vf)_mm256_cvtph_ps(_mm_loadu_si128((const __m128i *)p)); }
+#else
+static inline float h2f(uint16_t h) {
+    uint32_t sign = (uint32_t)(h & 0x8000u) << 16, e = (h >> 10) & 0x1fu, m = h & 0x3ffu, bits;
+    float f;
+    if (e == 0) { /* zero or subnormal: m * 2^-24, exact in float32 */
+        f = (float)m * 0x1p-24f;
+        memcpy(&bits, &f, 4);
+        bits |= sign;
+    } else if (e == 31) {
+        bits = sign | 0x7f800000u | (m << 13); /* inf, nan */
+    } else {
+        bits = sign | ((e + 112u) << 23) | (m << 13);
+    }
+    memcpy(&f, &bits, 4);
+    return f;
+}
+static inline vf hload(const uint16_t *p) {
+    vf v;
+    for (int l = 0; l < LANES; l++) v[l] = h2f(p[l]);
+    return v;
+}
+#endif
+
+/* Weight element `off` of a packed matrix of float32 (half 0) or float16 (half 1), as float32;
+   half is a constant in every specialisation below, so the test folds away. */
+static inline __attribute__((always_inline)) vf wload(const void *w, int half, int64_t off) {
+    return half ? hload((const uint16_t *)w + off) : vload((const float *)w + off);
+}
+static inline __attribute__((always_inline)) const void *wadd(const void *w, int half, int64_t off) {
+    return half ? (const void *)((const uint16_t *)w + off) : (const void *)((const float *)w + off);
+}
+
 /* out[r][0:nb*JB] = bias + sum_{i ascending} in[r][i] * w[i][:], for tr <= TR rows. The weight is
    packed in column blocks, wp (nb, n_in, JB), so that one block's reads are one sequential stream.
    Each row has its own accumulators and the same instruction sequence whatever tr is: tr only
    sets how many rows share each weight load. */
-static inline __attribute__((always_inline)) void tile_linear_n(const int tr, const float *const in[TR],
-                                                                const float *wp, const float *bias,
-                                                                int64_t n_in, int64_t nb, float *const out[TR]) {
+static inline __attribute__((always_inline)) void tile_linear_n(const int tr, const int half,
+                                                                const float *const in[TR], const void *wp,
+                                                                const float *bias, int64_t n_in, int64_t nb,
+                                                                float *const out[TR]) {
     for (int64_t b = 0; b < nb; b++) {
-        const float *wb = wp + b * n_in * JB;
+        const int64_t wb = b * n_in * JB;
         vf acc[TR][NV];
         for (int r = 0; r < tr; r++)
             for (int v = 0; v < NV; v++) acc[r][v] = (vf){0};
         for (int64_t i = 0; i < n_in; i++) {
             vf wv[NV];
-            for (int v = 0; v < NV; v++) wv[v] = vload(wb + i * JB + v * LANES);
+            for (int v = 0; v < NV; v++) wv[v] = wload(wp, half, wb + i * JB + v * LANES);
             for (int r = 0; r < tr; r++) {
                 vf xb = NEGZ + in[r][i]; /* x + -0 is x, bit for bit: a plain broadcast */
                 for (int v = 0; v < NV; v++) acc[r][v] += xb * wv[v];
@@ -73,17 +120,18 @@ static inline __attribute__((always_inline)) void tile_linear_n(const int tr, co
 /* One row, two column blocks at a time: 2 * NV accumulators instead of NV, so that the row's FMA
    chains are not bound by the FMA latency (with NV = 4 chains, a lone row ran at half the FMA rate).
    Each output element gets the same operations as in tile_linear_n, so the same bits. */
-static void row_linear(const float *in, const float *wp, const float *bias, int64_t n_in, int64_t nb,
-                       float *out) {
+static inline __attribute__((always_inline)) void row_linear(const int half, const float *in, const void *wp,
+                                                             const float *bias, int64_t n_in, int64_t nb,
+                                                             float *out) {
     int64_t b = 0;
     for (; b + 2 <= nb; b += 2) {
-        const float *w0 = wp + b * n_in * JB, *w1 = w0 + n_in * JB;
+        const int64_t w0 = b * n_in * JB, w1 = w0 + n_in * JB;
         vf acc[2 * NV];
         for (int v = 0; v < 2 * NV; v++) acc[v] = (vf){0};
         for (int64_t i = 0; i < n_in; i++) {
             vf xb = NEGZ + in[i];
-            for (int v = 0; v < NV; v++) acc[v] += xb * vload(w0 + i * JB + v * LANES);
-            for (int v = 0; v < NV; v++) acc[NV + v] += xb * vload(w1 + i * JB + v * LANES);
+            for (int v = 0; v < NV; v++) acc[v] += xb * wload(wp, half, w0 + i * JB + v * LANES);
+            for (int v = 0; v < NV; v++) acc[NV + v] += xb * wload(wp, half, w1 + i * JB + v * LANES);
         }
         for (int v = 0; v < 2 * NV; v++)
             vstore(out + b * JB + v * LANES, acc[v] + vload(bias + b * JB + v * LANES));
@@ -91,17 +139,27 @@ static void row_linear(const float *in, const float *wp, const float *bias, int6
     if (b < nb) {
         const float *const one_in[TR] = {in};
         float *const one_out[TR] = {out + b * JB};
-        tile_linear_n(1, one_in, wp + b * n_in * JB, bias + b * JB, n_in, nb - b, one_out);
+        tile_linear_n(1, half, one_in, wadd(wp, half, b * n_in * JB), bias + b * JB, n_in, nb - b, one_out);
     }
 }
 
-static void tile_linear(int tr, const float *const in[TR], const float *wp, const float *bias, int64_t n_in,
-                        int64_t nb, float *const out[TR]) {
-    switch (tr) { /* one specialisation per tile height, so the accumulators stay in registers */
-        case 1: row_linear(in[0], wp, bias, n_in, nb, out[0]); break;
-        case 2: tile_linear_n(2, in, wp, bias, n_in, nb, out); break;
-        case 3: tile_linear_n(3, in, wp, bias, n_in, nb, out); break;
-        default: tile_linear_n(TR, in, wp, bias, n_in, nb, out); break;
+/* half: the weights wp are float16 (1) or float32 (0); the biases are float32 either way. */
+static void tile_linear(int tr, int half, const float *const in[TR], const void *wp, const float *bias,
+                        int64_t n_in, int64_t nb, float *const out[TR]) {
+    /* one specialisation per tile height and weight type, so the accumulators stay in registers */
+    switch (tr * 2 + (half != 0)) {
+        case 2: row_linear(0, in[0], wp, bias, n_in, nb, out[0]); break;
+        case 3: row_linear(1, in[0], wp, bias, n_in, nb, out[0]); break;
+        case 4: tile_linear_n(2, 0, in, wp, bias, n_in, nb, out); break;
+        case 5: tile_linear_n(2, 1, in, wp, bias, n_in, nb, out); break;
+        case 6: tile_linear_n(3, 0, in, wp, bias, n_in, nb, out); break;
+        case 7: tile_linear_n(3, 1, in, wp, bias, n_in, nb, out); break;
+        default:
+            if (half)
+                tile_linear_n(TR, 1, in, wp, bias, n_in, nb, out);
+            else
+                tile_linear_n(TR, 0, in, wp, bias, n_in, nb, out);
+            break;
     }
 }
 
@@ -152,11 +210,11 @@ int sdp_moe_block(void) { return JB; }
 
 /* x (N, d), idx (N, K) int64 in [0, C), gate (N, K) -> y (N, d). Expert c's weights, packed in
    column blocks of JB (zero padded), are at w1[c] (nb1, d, JB), b1[c] (nb1 * JB), w2[c] (nb2, h, JB),
-   b2[c] (nb2 * JB), with nb1 * JB >= h and nb2 * JB >= d. All float32, contiguous.
-   Returns 0, or -1 on a bad index or no memory. */
-int sdp_moe_rows(const float *x, const int64_t *idx, const float *gate, const float *const *w1,
-                 const float *const *b1, const float *const *w2, const float *const *b2, float *y, int64_t N,
-                 int64_t K, int64_t C, int64_t d, int64_t h, int64_t nb1, int64_t nb2) {
+   b2[c] (nb2 * JB), with nb1 * JB >= h and nb2 * JB >= d. Contiguous; w1 and w2 float16 when half,
+   else float32; everything else float32. Returns 0, or -1 on a bad index or no memory. */
+int sdp_moe_rows(const float *x, const int64_t *idx, const float *gate, const void *const *w1,
+                 const float *const *b1, const void *const *w2, const float *const *b2, float *y, int64_t N,
+                 int64_t K, int64_t C, int64_t d, int64_t h, int64_t nb1, int64_t nb2, int half) {
     int64_t R = N * K, hp = nb1 * JB, dp = nb2 * JB;
     for (int64_t r = 0; r < R; r++)
         if (idx[r] < 0 || idx[r] >= C) return -1;
@@ -177,7 +235,8 @@ int sdp_moe_rows(const float *x, const int64_t *idx, const float *gate, const fl
     for (int64_t r = 0; r < R; r++) order[fill[idx[r]]++] = r;
 
     for (int64_t c = 0; c < C; c++) {
-        const float *W1 = w1[c], *B1 = b1[c], *W2 = w2[c], *B2 = b2[c];
+        const void *W1 = w1[c], *W2 = w2[c];
+        const float *B1 = b1[c], *B2 = b2[c];
         for (int64_t t = start[c]; t < start[c + 1]; t += TR) {
             int tr = start[c + 1] - t < TR ? (int)(start[c + 1] - t) : TR;
             const float *in[TR], *mid_in[TR];
@@ -188,9 +247,9 @@ int sdp_moe_rows(const float *x, const int64_t *idx, const float *gate, const fl
                 mid_in[s] = mid[s];
                 out[s] = tmp + s * dp;
             }
-            tile_linear(tr, in, W1, B1, d, nb1, mid);
+            tile_linear(tr, half, in, W1, B1, d, nb1, mid);
             for (int s = 0; s < tr; s++) gelu_row(mid[s], h);
-            tile_linear(tr, mid_in, W2, B2, h, nb2, out);
+            tile_linear(tr, half, mid_in, W2, B2, h, nb2, out);
             for (int s = 0; s < tr; s++) memcpy(outs + order[t + s] * d, out[s], (size_t)d * sizeof *outs);
         }
     }
@@ -221,7 +280,7 @@ int sdp_linear_rows(const float *x, const float *wp, const float *bias, float *y
             in[s] = x + (t + s) * n_in;
             out[s] = tmp ? tmp + s * np : y + (t + s) * n_out;
         }
-        tile_linear(tr, in, wp, bias, n_in, nb, out);
+        tile_linear(tr, 0, in, wp, bias, n_in, nb, out);
         if (tmp)
             for (int s = 0; s < tr; s++) memcpy(y + (t + s) * n_out, out[s], (size_t)n_out * sizeof *y);
     }
@@ -311,11 +370,11 @@ done:
 /* The MoE layer from its normalised input x (N, d): router logits x wr (wr packed, no bias), softmax
    over the C candidates -> probs (N, C), the top_k largest (the lower index first on ties) -> idx
    (N, top_k), gates = their probabilities (renormalised to sum to 1 when renorm), then
-   sdp_moe_rows -> y (N, d). Returns 0, or -1. */
-int sdp_moe_layer(const float *x, const float *wr, const float *br, int64_t nbr, const float *const *w1,
-                  const float *const *b1, const float *const *w2, const float *const *b2, float *y, float *probs,
+   sdp_moe_rows -> y (N, d) (half: the experts' weights are float16). Returns 0, or -1. */
+int sdp_moe_layer(const float *x, const float *wr, const float *br, int64_t nbr, const void *const *w1,
+                  const float *const *b1, const void *const *w2, const float *const *b2, float *y, float *probs,
                   int64_t *idx, int64_t N, int64_t C, int64_t K, int renorm, int64_t d, int64_t h, int64_t nb1,
-                  int64_t nb2) {
+                  int64_t nb2, int half) {
     float *gate = malloc((size_t)(N * K > 0 ? N * K : 1) * sizeof *gate);
     if (!gate) return -1;
     if (sdp_linear_rows(x, wr, br, probs, N, d, C, nbr)) {
@@ -346,7 +405,7 @@ int sdp_moe_layer(const float *x, const float *wr, const float *br, int64_t nbr,
         if (renorm)
             for (int64_t k = 0; k < K; k++) gate[n * K + k] /= gsum;
     }
-    int rc = sdp_moe_rows(x, idx, gate, w1, b1, w2, b2, y, N, K, C, d, h, nb1, nb2);
+    int rc = sdp_moe_rows(x, idx, gate, w1, b1, w2, b2, y, N, K, C, d, h, nb1, nb2, half);
     free(gate);
     return rc;
 }
@@ -371,8 +430,12 @@ typedef struct {
     const float *mem_kv; /* (B, S, 2d): this step's cross-attention keys and values */
     int64_t S;
     sdp_lin router; /* w NULL: a dense FFN, the single expert 0 with gate 1 */
-    const float *const *w1, *const *b1, *const *w2, *const *b2;
+    const void *const *w1;
+    const float *const *b1;
+    const void *const *w2;
+    const float *const *b2;
     int64_t C, h, nb1, nb2; /* candidates, the experts' hidden width, their column blocks */
+    int64_t half;           /* the experts' w1 and w2 are float16 */
     sdp_lin ad1, ad2; /* the task's FFN adapter d -> r -> d (Mish between); ad1.w NULL: none */
     float *probs;     /* (B*T, C) router probabilities out, or NULL */
     int64_t *idx;     /* (B*T, K) chosen candidates out, or NULL */
@@ -454,11 +517,12 @@ int sdp_denoise_step(const sdp_step *s, const sdp_block *blocks) {
         if (bk->router.w) {
             if (sdp_moe_layer(h, bk->router.w, bk->router.b, bk->router.nb, bk->w1, bk->b1, bk->w2, bk->b2, t,
                               bk->probs ? bk->probs : probs, bk->idx ? bk->idx : idx, M, bk->C, K, (int)s->renorm, d,
-                              bk->h, bk->nb1, bk->nb2))
+                              bk->h, bk->nb1, bk->nb2, (int)bk->half))
                 goto done;
         } else { /* dense FFN: expert 0, gate 1 */
             for (int64_t m = 0; m < M; m++) idx[m] = 0, gate[m] = 1.0f;
-            if (sdp_moe_rows(h, idx, gate, bk->w1, bk->b1, bk->w2, bk->b2, t, M, 1, 1, d, bk->h, bk->nb1, bk->nb2))
+            if (sdp_moe_rows(h, idx, gate, bk->w1, bk->b1, bk->w2, bk->b2, t, M, 1, 1, d, bk->h, bk->nb1, bk->nb2,
+                             (int)bk->half))
                 goto done;
         }
         if (bk->ad1.w) {

@@ -39,7 +39,7 @@ class _Block(ctypes.Structure):
         ("self_q", _Lin), ("self_kv", _Lin), ("self_o", _Lin), ("cross_q", _Lin), ("cross_o", _Lin),
         ("mem_kv", _P), ("S", _I), ("router", _Lin),
         ("w1", _P), ("b1", _P), ("w2", _P), ("b2", _P), ("C", _I), ("h", _I), ("nb1", _I), ("nb2", _I),
-        ("ad1", _Lin), ("ad2", _Lin), ("probs", _P), ("idx", _P),
+        ("half", _I), ("ad1", _Lin), ("ad2", _Lin), ("probs", _P), ("idx", _P),
     ]  # fmt: skip
 
 
@@ -139,6 +139,7 @@ class DenoiseStep:
             cb.w1, cb.b1, cb.w2, cb.b2 = (a.data_ptr() + 8 * C * i for i in range(4))
             cb.C, cb.h = C, b.experts.h
             cb.nb1, cb.nb2 = b.experts.banks[0].w1.shape[1], b.experts.banks[0].w2.shape[1]
+            cb.half = int(b.experts.half)
             if b.adapter is not None:
                 cb.ad1, cb.ad2 = _lin(b.adapter[0]), _lin(b.adapter[1])
         s = self.step = _Step()

@@ -298,3 +298,85 @@ def test_fused_step_follows_weight_changes(monkeypatch: pytest.MonkeyPatch) -> N
             kept = pol.denoiser.time_kv(steps, torch.float32)
             pol.denoiser._time_kv.clear()
             assert all(torch.equal(a, b) for a, b in zip(kept, pol.denoiser.time_kv(steps, torch.float32)))
+
+
+def _round_experts_to_half(pol: SparseDiffusionPolicy) -> None:
+    """Every expert (or dense FFN) matrix rounded to float16 and back, in place (biases unchanged)."""
+    with torch.no_grad():
+        for block in pol.denoiser.blocks:
+            ffn = block.moe
+            mats = (
+                [m for b in ffn.banks for m in (b.w1, b.w2)]
+                if isinstance(ffn, MoELayer)
+                else [ffn.fc1.weight, ffn.fc2.weight]
+            )
+            for m in mats:
+                m.copy_(m.half().float())
+
+
+@pytest.mark.parametrize(
+    ("kind", "task"), [("sdp", "a"), ("sdp-transfer", "b"), ("dense", "a")], ids=["sdp", "transfer", "dense"]
+)
+def test_float16_experts_compute_the_float32_kernel_on_rounded_weights_bit_for_bit(
+    kind: str, task: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """SDP_EXPERT_DTYPE=float16: the chunk with half expert weights equals the float32 chunk on the
+    same weights rounded to float16, bit for bit (the widening is exact), rows stay independent
+    (batch 5 equals each row alone), and it is not the float32 result on the unrounded weights."""
+    torch.manual_seed(0)
+    pol = _trained(
+        TCDPolicy(ModelConfig()) if kind == "dense" else SparseDiffusionPolicy(ModelConfig()),
+        kind == "sdp-transfer",
+    )
+    obs = {k: torch.randn(5, pol.cfg.n_obs_steps, d) for k, d in pol.tasks[task].obs_dims.items()}
+    noise = torch.randn(5, pol.cfg.horizon, pol.tasks[task].action_dim)
+    with torch.inference_mode():
+        full = pol.predict_action(obs, task, noise=noise)
+        monkeypatch.setattr(kernels, "EXPERT_HALF", True)
+        assert kernels.kernel_name().endswith("-f16")
+        half = pol.predict_action(obs, task, noise=noise)
+        alone = torch.cat(
+            [
+                pol.predict_action({k: v[i : i + 1] for k, v in obs.items()}, task, noise=noise[i : i + 1])
+                for i in range(5)
+            ]
+        )
+    assert torch.equal(half, alone)
+    assert not torch.equal(half, full)
+    torch.testing.assert_close(half, full, atol=0.05, rtol=0.0)  # near, but its own bits
+    monkeypatch.setattr(kernels, "EXPERT_HALF", False)
+    _round_experts_to_half(pol)
+    with torch.inference_mode():
+        rounded = pol.predict_action(obs, task, noise=noise)  # repacked: the weights changed
+    assert torch.equal(rounded, half)
+
+
+def test_float16_expert_rows_equal_float32_rows_on_rounded_weights() -> None:
+    """The dispatch alone (sdp_moe_rows), at widths that are not multiples of the kernel's block."""
+    layer = spread_layer(16, banks=2, d=32, h=48)
+    x = torch.randn(40, 32)
+    with torch.inference_mode():
+        gate, idx = (x @ layer.routers["t"].weight).softmax(-1).topk(layer.top_k, dim=-1)
+        banks = [(b.w1, b.b1, b.w2, b.b2) for b in layer.banks]
+        half = kernels.ExpertTable.of([kernels.pack_experts(*b, half=True) for b in banks], 32, 48)
+        rounded = kernels.ExpertTable.of(
+            [
+                kernels.pack_experts(w1.half().float(), b1, w2.half().float(), b2, half=False)
+                for w1, b1, w2, b2 in banks
+            ],
+            32,
+            48,
+        )
+        assert half.half and not rounded.half and half.banks[0].w1.dtype == torch.float16
+        assert torch.equal(kernels.moe_rows(x, idx, gate, half), kernels.moe_rows(x, idx, gate, rounded))
+        with pytest.raises(ValueError, match="must all be float32 or all float16"):
+            kernels.ExpertTable.of([half.banks[0], rounded.banks[1]], 32, 48)
+
+
+def test_expert_dtype_setting_is_checked(monkeypatch: pytest.MonkeyPatch) -> None:
+    for value, half in (("float16", True), ("fp16", True), ("float32", False), ("", False)):
+        monkeypatch.setenv("SDP_EXPERT_DTYPE", value)
+        assert kernels._expert_half_from_env() is half
+    monkeypatch.setenv("SDP_EXPERT_DTYPE", "int8")
+    with pytest.raises(ValueError, match="float32 or float16, not 'int8'"):
+        kernels._expert_half_from_env()
