@@ -447,6 +447,34 @@ def _units() -> list[Unit]:
                 stage_opts={**t8},
             )
         )
+    # Session 12: Deliver 1's other "richer library", a multitask base, with today's defaults. `mt`
+    # above (lr 1e-3) fed only the old t7 transfer (stack 0.20). Here lift and can trained together
+    # at the chain's lr 3e-3 for 4000 steps (as `mt`), then stack by the default transfer (t8,
+    # transfer_lr 1e-2) on the two seeds of the chain library's stack arms
+    u.append(
+        Unit(
+            "mt-lr3",
+            "lift+can",
+            "base",
+            None,
+            4000,
+            "multitask base (lift + can together), lr 3e-3",
+            train={"lr": 3e-3},
+        )
+    )
+    for seed in (0, 1):
+        u.append(
+            Unit(
+                "stack/mt-t8-lr1e2" + (f"-s{seed}" if seed else ""),
+                "stack",
+                "transfer",
+                "mt-lr3",
+                steps,
+                f"t8 from the multitask base mt-lr3, transfer_lr 1e-2, seed {seed}",
+                train={"transfer_lr": 1e-2, **({"seed": seed} if seed else {})},
+                stage_opts={**t8},
+            )
+        )
     # Transfer units that name no FFN adapters were measured before they existed (run_stage's
     # default was none): pinned to none, so that they reproduce now that transfer's default has them.
     # Likewise they trained at `lr` (transfer_lr did not exist): pinned to it.
