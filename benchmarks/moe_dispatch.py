@@ -238,8 +238,9 @@ def main() -> None:
     rows = []
     for name, t in med.items():
         base = name.split()[0]
-        mem = mem_bound[f"{base} f16"] if name.endswith(" f16") else mem_bound[base]
-        roof = max(bound, mem) if not name.startswith("all-") else None
+        roof = None
+        if not name.startswith("all-"):
+            roof = max(bound, mem_bound[f"{base} f16" if name.endswith(" f16") else base])
         rows.append(
             {
                 "model": name,

@@ -84,10 +84,11 @@ def speed_section(folder: Path = RESULTS) -> list[str]:
                 f"P1's floor on this host: at batch 1, sdp-64 must read its experts' weights, {bound:.2f} ms at"
                 f" the measured read bandwidth ({md['read_bandwidth_gbs']:.1f} GB/s), so pool 64 ÷ pool 8 is at"
                 f" least {bound:.2f} / {sdp8:.2f} = **{bound / sdp8:.2f}** while sdp-8 takes {sdp8:.2f} ms; 1.05"
-                " needs fewer bytes per expert (fp32 weights today).",
+                " needs fewer bytes per expert (float16 experts, below, halve them).",
                 "",
             ]
-        steps = [k for k in rows if k.startswith("sdp-8 ")] + ["sdp-8"]
+        out += _float16(md, rows, folder)
+        steps = [k for k in rows if k.startswith("sdp-8 ") and not k.endswith(" f16")] + ["sdp-8"]
         out += [
             "What each change of the inference path bought on sdp-8 (ms per chunk, batch 1, one run):",
             "",
@@ -97,3 +98,40 @@ def speed_section(folder: Path = RESULTS) -> list[str]:
             "",
         ]  # fmt: skip
     return out
+
+
+def _float16(md: dict[str, Any], rows: dict[str, float], folder: Path) -> list[str]:
+    """The opt-in float16 experts (SDP_EXPERT_DTYPE): moe_dispatch's f16 arms, serving_float16.json
+    beside serving.json, and expert_dtype.json's rollouts, where recorded."""
+    r = md.get("ratios", {})
+    if "pool_64_over_8_f16" not in r:
+        return []
+    text = (
+        "Float16 experts (opt-in, `SDP_EXPERT_DTYPE=float16`; exact to the float32 kernel on the rounded"
+        f" weights): pool 64 ÷ pool 8 **{r['pool_64_over_8_f16']:.2f}** against {r['pool_64_over_8']:.2f} in"
+        f" float32 (same run); sdp-64 {rows['sdp-64 f16']:.2f} ms against {rows['sdp-64']:.2f}"
+        f" ({r['sdp-64_f16_over_f32']:.2f}x), sdp-8 {r['sdp-8_f16_over_f32']:.2f}x, dense"
+        f" {r['dense_f16_over_f32']:.2f}x (a small pool's weights sit in cache, and widening them costs)."
+    )
+    f16, f32 = (folder / "serving_float16.json", folder / "serving.json")
+    if f16.exists() and f32.exists():
+        a, b = (json.loads(f.read_text())["ratios"] for f in (f16, f32))
+        text += (
+            f" Through HTTP, the newest of 16 tasks ÷ the first: {a['newest_over_first_task_p50']:.2f} against"
+            f" {b['newest_over_first_task_p50']:.2f} (`serving.py --expert-dtype float16`, run beside the"
+            f" float32 one); 16 clients ÷ serial {a['concurrent_over_serial_throughput']:.2f}."
+        )
+    ed = folder / "expert_dtype.json"
+    if ed.exists():
+        tasks = json.loads(ed.read_text())["tasks"]
+        cells = [
+            f"{t} {v['float32']['success_rate']:.2f} -> {v['float16']['success_rate']:.2f}"
+            f" ({v['same_outcome']}/{v['float32']['n_episodes']} episodes with the same outcome)"
+            for t, v in tasks.items()
+        ]
+        text += (
+            " Rollouts on the same episodes, float32 -> float16 (`benchmarks/expert_dtype.py`): "
+            + "; ".join(cells)
+            + "."
+        )
+    return [text, ""]

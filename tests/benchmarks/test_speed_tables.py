@@ -67,3 +67,37 @@ def test_the_serving_medians_are_quoted_with_the_load_generators_cost(tmp_path: 
     assert "/act p50 7.80 ms against 6.00 ms in-process (from httpx, 9.00 ms)" in text
     assert "128 requests/s one at a time, 270 with 16 clients" in text
     assert "0.20 and 0.10 core-ms" in text
+
+
+def test_float16_experts_are_reported_beside_float32_where_recorded(tmp_path: Path) -> None:
+    ratios = {
+        "pool_64_over_8": 1.6,
+        "pool_64_over_8_f16": 1.16,
+        "sdp-8_f16_over_f32": 1.0,
+        "sdp-64_f16_over_f32": 0.72,
+        "dense_f16_over_f32": 1.15,
+    }
+    rows = [
+        {"model": m, "ms": ms}
+        for m, ms in (("sdp-8", 6.6), ("sdp-8 f16", 6.6), ("sdp-64", 10.6), ("sdp-64 f16", 7.7))
+    ]
+    (tmp_path / "moe_dispatch.json").write_text(json.dumps({"ratios": ratios, "rows": rows}))
+    text = "\n".join(speed_section(tmp_path))
+    assert (
+        "pool 64 ÷ pool 8 **1.16** against 1.60 in float32 (same run); sdp-64 7.70 ms against 10.60 (0.72x)"
+        in text
+    )
+    assert "| f16 |" not in text  # not a step of the fused path's history
+    assert "Through HTTP" not in text and "Rollouts" not in text  # not recorded: not invented
+    for name, newest in (("serving_float16", 1.21), ("serving", 1.35)):
+        body = {"ratios": {"newest_over_first_task_p50": newest, "concurrent_over_serial_throughput": 2.3}}
+        (tmp_path / f"{name}.json").write_text(json.dumps(body))
+    run = {"success_rate": 0.94, "n_episodes": 50}
+    (tmp_path / "expert_dtype.json").write_text(
+        json.dumps(
+            {"tasks": {"can": {"float32": run, "float16": {**run, "success_rate": 0.92}, "same_outcome": 47}}}
+        )
+    )
+    text = "\n".join(speed_section(tmp_path))
+    assert "the newest of 16 tasks ÷ the first: 1.21 against 1.35" in text
+    assert "can 0.94 -> 0.92 (47/50 episodes with the same outcome)" in text
