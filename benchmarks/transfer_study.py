@@ -433,24 +433,10 @@ def _units() -> list[Unit]:
             )
         )
     # Deliver 1's "richer library": stack by the default transfer from lift + can + square (the
-    # 12,000-step square stage), against the lift + can library's arms above (same seeds, same steps)
-    for seed in (0, 1):
-        u.append(
-            Unit(
-                "stack/sq-t8-lr1e2" + (f"-s{seed}" if seed else ""),
-                "stack",
-                "transfer",
-                "square/chain-lr3-12k",
-                steps,
-                f"t8 from lift + can + square (square/chain-lr3-12k), transfer_lr 1e-2, seed {seed}",
-                train={"transfer_lr": 1e-2, **({"seed": seed} if seed else {})},
-                stage_opts={**t8},
-            )
-        )
-    # Session 12: Deliver 1's other "richer library", a multitask base, with today's defaults. `mt`
-    # above (lr 1e-3) fed only the old t7 transfer (stack 0.20). Here lift and can trained together
-    # at the chain's lr 3e-3 for 4000 steps (as `mt`), then stack by the default transfer (t8,
-    # transfer_lr 1e-2) on the two seeds of the chain library's stack arms
+    # 12,000-step square stage), against the lift + can library's arms above (same seeds, same steps).
+    # Session 12: the other "richer library", a multitask base, with today's defaults. `mt` above
+    # (lr 1e-3) fed only the old t7 transfer (stack 0.20); mt-lr3 trains lift and can together at the
+    # chain's lr 3e-3 for 4000 steps (as `mt`), then stack takes the default transfer from it.
     u.append(
         Unit(
             "mt-lr3",
@@ -462,19 +448,23 @@ def _units() -> list[Unit]:
             train={"lr": 3e-3},
         )
     )
-    for seed in (0, 1):
-        u.append(
-            Unit(
-                "stack/mt-t8-lr1e2" + (f"-s{seed}" if seed else ""),
-                "stack",
-                "transfer",
-                "mt-lr3",
-                steps,
-                f"t8 from the multitask base mt-lr3, transfer_lr 1e-2, seed {seed}",
-                train={"transfer_lr": 1e-2, **({"seed": seed} if seed else {})},
-                stage_opts={**t8},
+    for lib, parent, what in (
+        ("sq", "square/chain-lr3-12k", "lift + can + square (square/chain-lr3-12k)"),
+        ("mt", "mt-lr3", "the multitask base mt-lr3"),
+    ):
+        for seed in (0, 1):
+            u.append(
+                Unit(
+                    f"stack/{lib}-t8-lr1e2" + (f"-s{seed}" if seed else ""),
+                    "stack",
+                    "transfer",
+                    parent,
+                    steps,
+                    f"t8 from {what}, transfer_lr 1e-2, seed {seed}",
+                    train={"transfer_lr": 1e-2, **({"seed": seed} if seed else {})},
+                    stage_opts={**t8},
+                )
             )
-        )
     # Transfer units that name no FFN adapters were measured before they existed (run_stage's
     # default was none): pinned to none, so that they reproduce now that transfer's default has them.
     # Likewise they trained at `lr` (transfer_lr did not exist): pinned to it.
