@@ -111,7 +111,7 @@ def _float16(md: dict[str, Any], rows: dict[str, float], folder: Path) -> list[s
         f" weights): pool 64 ÷ pool 8 **{r['pool_64_over_8_f16']:.2f}** against {r['pool_64_over_8']:.2f} in"
         f" float32 (same run); sdp-64 {rows['sdp-64 f16']:.2f} ms against {rows['sdp-64']:.2f}"
         f" ({r['sdp-64_f16_over_f32']:.2f}x), sdp-8 {r['sdp-8_f16_over_f32']:.2f}x, dense"
-        f" {r['dense_f16_over_f32']:.2f}x (a small pool's weights sit in cache, and widening them costs)."
+        f" {r['dense_f16_over_f32']:.2f}x."
     )
     f16, f32 = (folder / "serving_float16.json", folder / "serving.json")
     if f16.exists() and f32.exists():
