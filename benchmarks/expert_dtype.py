@@ -59,10 +59,12 @@ def open_loop(policy: SparseDiffusionPolicy, task: str, batch: int = 64) -> dict
         rec = RoutingRecord()
         with torch.inference_mode():
             out[dtype] = policy.predict_action(obs, task, noise=noise, record=rec)
-        routes[dtype] = torch.stack(rec.choices)
+        routes[dtype] = torch.stack(rec.choices) if rec.choices else None  # None: a dense model
     kernels.EXPERT_HALF = False
     diff = (out["float16"] - out["float32"]).abs()
-    changed = (routes["float16"] != routes["float32"]).any(-1).float().mean().item()
+    changed = None
+    if routes["float32"] is not None:
+        changed = (routes["float16"] != routes["float32"]).any(-1).float().mean().item()
     return {
         "batch": batch,
         "max_abs_action_diff": diff.max().item(),
@@ -91,6 +93,7 @@ def main() -> None:
         "torch": torch.__version__,
         "policy": str(a.policy),
         "episodes": a.episodes,
+        "workers": a.workers,
         "seed": EVAL_SEED,
         "tasks": {},
     }
@@ -99,10 +102,15 @@ def main() -> None:
     for task in a.tasks.split(","):
         row: dict[str, Any] = {"open_loop": open_loop(policy, task)}
         for dtype in DTYPES:
-            os.environ["SDP_EXPERT_DTYPE"] = dtype  # the rollout processes read it when they start
+            # this process rolls out episodes too (all of them with --workers 1): its kernels read
+            # EXPERT_HALF; the spawned rollout processes read the variable when they import sdp
+            kernels.EXPERT_HALF = dtype == "float16"
+            os.environ["SDP_EXPERT_DTYPE"] = dtype
             t0 = time.perf_counter()
             row[dtype] = inlib.evaluate_saved(a.policy, task, a.episodes, EVAL_SEED, None, a.workers)
             row[dtype]["wall_s"] = time.perf_counter() - t0
+            row[dtype]["kernels"] = kernels.kernel_name()
+        kernels.EXPERT_HALF = False
         os.environ.pop("SDP_EXPERT_DTYPE", None)
         same = sum(
             x == y for x, y in zip(row["float32"]["episode_success"], row["float16"]["episode_success"])
@@ -117,7 +125,7 @@ def main() -> None:
         print(
             f"| {task} | {cell(f32)} | {cell(f16)} | {same}/{a.episodes} | {ol['max_abs_action_diff']:.2e} "
             f"(mean {ol['mean_abs_action_diff']:.1e}, actions ~{ol['action_scale']:.2f}) "
-            f"| {ol['routed_tokens_with_another_choice']:.1%} |"
+            f"| {'-' if ol['routed_tokens_with_another_choice'] is None else format(ol['routed_tokens_with_another_choice'], '.1%')} |"
         )
     a.out.mkdir(parents=True, exist_ok=True)
     (a.out / "expert_dtype.json").write_text(json.dumps(result, indent=1))

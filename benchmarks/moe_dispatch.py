@@ -199,7 +199,7 @@ def main() -> None:
         for name, kinds, once in ABLATION[:-1]:  # the last one is the default path, timed above
             if kinds <= native:
                 arms[f"{base} {name}"] = (pols[base], "sparse", kinds, once, False)
-        if "moe" in native:
+        if "moe" in native and (base != "dense" or "step" in native):  # a dense FFN: fused step only
             arms[f"{base} f16"] = (pols[base], "sparse", native, True, True)
     obs = {k: torch.randn(1, 2, d) for k, d in OBS.items()}
     times: dict[str, list[float]] = {k: [] for k in arms}

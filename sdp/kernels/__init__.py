@@ -87,6 +87,7 @@ def _expert_half_from_env() -> bool:
 
 
 EXPERT_HALF = _expert_half_from_env()  # expert weights packed as float16 for the native kernels
+HALF_MAX = 65504.0  # the largest finite float16
 
 
 def _compiler() -> str | None:
@@ -236,6 +237,11 @@ def pack_experts(w1: Tensor, b1: Tensor, w2: Tensor, b2: Tensor, half: bool | No
         w1p, b1p = _pack(w1.detach(), b1.detach(), block)
         w2p, b2p = _pack(w2.detach(), b2.detach(), block)
         if half:
+            big = max(w1p.abs().max().item(), w2p.abs().max().item())
+            if not big <= HALF_MAX:  # also NaN
+                raise ValueError(
+                    f"an expert weight of magnitude {big:g} does not fit float16 (max {HALF_MAX:g})"
+                )
             w1p, w2p = w1p.half(), w2p.half()
     return PackedExperts(w1p, b1p, w2p, b2p)
 

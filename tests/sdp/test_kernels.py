@@ -345,6 +345,8 @@ def test_float16_experts_compute_the_float32_kernel_on_rounded_weights_bit_for_b
     assert not torch.equal(half, full)
     torch.testing.assert_close(half, full, atol=0.05, rtol=0.0)  # near, but its own bits
     monkeypatch.setattr(kernels, "EXPERT_HALF", False)
+    with torch.inference_mode():
+        assert torch.equal(pol.predict_action(obs, task, noise=noise), full)  # back to float32's packs
     _round_experts_to_half(pol)
     with torch.inference_mode():
         rounded = pol.predict_action(obs, task, noise=noise)  # repacked: the weights changed
@@ -380,3 +382,27 @@ def test_expert_dtype_setting_is_checked(monkeypatch: pytest.MonkeyPatch) -> Non
     monkeypatch.setenv("SDP_EXPERT_DTYPE", "int8")
     with pytest.raises(ValueError, match="float32 or float16, not 'int8'"):
         kernels._expert_half_from_env()
+
+
+def test_float16_experts_on_the_per_layer_path_equal_float32_on_rounded_weights(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The MoE layer's own native call (router, top-k and experts: sdp_moe_layer), at widths that
+    are not multiples of the kernel's block, and the float16 overflow check."""
+    layer = spread_layer(16, banks=2, d=48, h=40)
+    x = torch.randn(3, 10, 48)
+    with torch.inference_mode():
+        monkeypatch.setattr(kernels, "EXPERT_HALF", True)
+        half = layer(x, "t")
+        monkeypatch.setattr(kernels, "EXPERT_HALF", False)
+        full = layer(x, "t")
+    assert not torch.equal(half, full)
+    with torch.no_grad():
+        for bank in layer.banks:
+            for m in (bank.w1, bank.w2):
+                m.copy_(m.half().float())
+    with torch.inference_mode():
+        assert torch.equal(layer(x, "t"), half)
+    b = layer.banks[0]
+    with pytest.raises(ValueError, match="does not fit float16"):
+        kernels.pack_experts(b.w1 * 1e6, b.b1, b.w2, b.b2, half=True)
