@@ -24,7 +24,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script 
 
 import argparse  # noqa: E402
 import json  # noqa: E402
-import os  # noqa: E402
 import time  # noqa: E402
 from typing import Any  # noqa: E402
 
@@ -55,12 +54,12 @@ def open_loop(policy: SparseDiffusionPolicy, task: str, batch: int = 64) -> dict
     noise = torch.randn(batch, policy.cfg.horizon, spec.action_dim, generator=gen)
     out, routes = {}, {}
     for dtype in DTYPES:
-        kernels.EXPERT_HALF = dtype == "float16"
+        kernels.set_expert_dtype(dtype)
         rec = RoutingRecord()
         with torch.inference_mode():
             out[dtype] = policy.predict_action(obs, task, noise=noise, record=rec)
         routes[dtype] = torch.stack(rec.choices) if rec.choices else None  # None: a dense model
-    kernels.EXPERT_HALF = False
+    kernels.set_expert_dtype("float32")
     diff = (out["float16"] - out["float32"]).abs()
     changed = None
     if routes["float32"] is not None:
@@ -102,16 +101,12 @@ def main() -> None:
     for task in a.tasks.split(","):
         row: dict[str, Any] = {"open_loop": open_loop(policy, task)}
         for dtype in DTYPES:
-            # this process rolls out episodes too (all of them with --workers 1): its kernels read
-            # EXPERT_HALF; the spawned rollout processes read the variable when they import sdp
-            kernels.EXPERT_HALF = dtype == "float16"
-            os.environ["SDP_EXPERT_DTYPE"] = dtype
+            kernels.set_expert_dtype(dtype)  # this process rolls out too, beside the spawned ones
             t0 = time.perf_counter()
             row[dtype] = inlib.evaluate_saved(a.policy, task, a.episodes, EVAL_SEED, None, a.workers)
             row[dtype]["wall_s"] = time.perf_counter() - t0
             row[dtype]["kernels"] = kernels.kernel_name()
-        kernels.EXPERT_HALF = False
-        os.environ.pop("SDP_EXPERT_DTYPE", None)
+        kernels.set_expert_dtype("float32")
         same = sum(
             x == y for x, y in zip(row["float32"]["episode_success"], row["float16"]["episode_success"])
         )

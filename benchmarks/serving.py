@@ -176,8 +176,7 @@ def main() -> None:
         help="expert weights of the native kernels, servers and in-process alike (SDP_EXPERT_DTYPE)",
     )
     args = ap.parse_args()
-    os.environ["SDP_EXPERT_DTYPE"] = args.expert_dtype  # the servers inherit it
-    kernels.EXPERT_HALF = args.expert_dtype == "float16"
+    kernels.set_expert_dtype(args.expert_dtype)  # in-process, and the servers inherit it
     out = OUT if args.expert_dtype == "float32" else OUT.with_name(f"serving_{args.expert_dtype}.json")
     torch.set_num_threads(args.threads)
 

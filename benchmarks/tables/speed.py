@@ -87,7 +87,7 @@ def speed_section(folder: Path = RESULTS) -> list[str]:
                 " needs fewer bytes per expert (float16 experts, below, halve them).",
                 "",
             ]
-        out += _float16(md, rows, folder)
+        out += _float16(md, rows, folder, runs.get("serving"))
         steps = [k for k in rows if k.startswith("sdp-8 ") and not k.endswith(" f16")] + ["sdp-8"]
         out += [
             "What each change of the inference path bought on sdp-8 (ms per chunk, batch 1, one run):",
@@ -100,7 +100,9 @@ def speed_section(folder: Path = RESULTS) -> list[str]:
     return out
 
 
-def _float16(md: dict[str, Any], rows: dict[str, float], folder: Path) -> list[str]:
+def _float16(
+    md: dict[str, Any], rows: dict[str, float], folder: Path, serving: dict[str, Any] | None
+) -> list[str]:
     """The opt-in float16 experts (SDP_EXPERT_DTYPE): moe_dispatch's f16 arms, serving_float16.json
     beside serving.json, and expert_dtype.json's rollouts, where recorded."""
     r = md.get("ratios", {})
@@ -113,9 +115,9 @@ def _float16(md: dict[str, Any], rows: dict[str, float], folder: Path) -> list[s
         f" ({r['sdp-64_f16_over_f32']:.2f}x), sdp-8 {r['sdp-8_f16_over_f32']:.2f}x, dense"
         f" {r['dense_f16_over_f32']:.2f}x."
     )
-    f16, f32 = (folder / "serving_float16.json", folder / "serving.json")
-    if f16.exists() and f32.exists():
-        a, b = (json.loads(f.read_text())["ratios"] for f in (f16, f32))
+    f16 = folder / "serving_float16.json"
+    if f16.exists() and serving:
+        a, b = json.loads(f16.read_text())["ratios"], serving["ratios"]
         text += (
             f" Through HTTP, the newest of 16 tasks ÷ the first: {a['newest_over_first_task_p50']:.2f} against"
             f" {b['newest_over_first_task_p50']:.2f} (`serving.py --expert-dtype float16`, run beside the"

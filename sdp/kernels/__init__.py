@@ -77,8 +77,8 @@ def _enabled_from_env() -> set[str]:
 ENABLED = _enabled_from_env()  # the kinds of layer that use their native kernel
 
 
-def _expert_half_from_env() -> bool:
-    value = os.environ.get("SDP_EXPERT_DTYPE", "float32").strip().lower()
+def _is_half(value: str) -> bool:
+    value = value.strip().lower()
     if value in ("float16", "fp16", "half"):
         return True
     if value in ("", "float32", "fp32", "float"):
@@ -86,8 +86,21 @@ def _expert_half_from_env() -> bool:
     raise ValueError(f"SDP_EXPERT_DTYPE must be float32 or float16, not {value!r}")
 
 
+def _expert_half_from_env() -> bool:
+    return _is_half(os.environ.get("SDP_EXPERT_DTYPE", "float32"))
+
+
 EXPERT_HALF = _expert_half_from_env()  # expert weights packed as float16 for the native kernels
 HALF_MAX = 65504.0  # the largest finite float16
+
+
+def set_expert_dtype(value: str) -> None:
+    """'float32' or 'float16' expert weights, for this process's kernels (EXPERT_HALF) and, through
+    SDP_EXPERT_DTYPE, for the processes it starts after this (servers, rollout workers): the two
+    must agree, since an evaluator rolls out in its own process as well as in the ones it spawns."""
+    global EXPERT_HALF
+    EXPERT_HALF = _is_half(value)
+    os.environ["SDP_EXPERT_DTYPE"] = value
 
 
 def _compiler() -> str | None:
