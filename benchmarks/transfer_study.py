@@ -432,6 +432,26 @@ def _units() -> list[Unit]:
                 eval_old=("lift", "can"),
             )
         )
+    # Session 13: at 12,000 steps FFT reached 0.90 and SDP's continual stage 0.60, with a best
+    # validation loss of 0.039 against 0.047. What differs is what may change: SDP trains 4 new
+    # experts, a router and a linear obs encoder over a trunk frozen after lift (cond_encoder, attention,
+    # norms). This arm gives the square stage what the paper's continual stages have and what the task
+    # may own without touching older tasks: 8 new experts per layer (the paper's setting; active
+    # parameters per token unchanged, top-2), its own LayerNorm scales and shifts (norm adapters), and
+    # a residual MLP (Do -> 256 -> d) in its obs encoder, ahead of the frozen cond_encoder.
+    u.append(
+        Unit(
+            "square/chain-x8-ad-12k",
+            "square",
+            "continual",
+            "can/chain-lr3",
+            12000,
+            "continual square after can/chain-lr3, 8 new experts, norm adapters, obs MLP 256, 12,000 steps",
+            stage_opts={"n_new_experts": 8, "norm_adapters": True, "encoder_hidden": 256},
+            curve_every=3000,
+            eval_old=("lift", "can"),
+        )
+    )
     # Deliver 1's "richer library": stack by the default transfer from lift + can + square (the
     # 12,000-step square stage), against the lift + can library's arms above (same seeds, same steps).
     # Session 12: the other "richer library", a multitask base, with today's defaults. `mt` above

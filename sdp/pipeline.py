@@ -145,6 +145,7 @@ def run_stage(
     norm_adapters: bool | None = None,
     ffn_adapter: int | None = None,
     vision_temperature: float | None = None,
+    n_new_experts: int | None = None,
 ) -> StageResult:
     """Add the task(s) in `demos` to `policy` for `stage`, train, compute usage, and package it all.
 
@@ -158,6 +159,8 @@ def run_stage(
     whose action dim is not the trunk's, none otherwise). `ffn_adapter` r > 0 gives the new task an
     always-on MLP d -> r -> d beside each layer's MoE (sdp/denoiser.py, FFNAdapter; default:
     `transfer_ffn_adapter(cfg)` for transfer (32 on the default model), none otherwise).
+    `n_new_experts` sets the experts per layer that this continual or fft stage appends (default:
+    `ModelConfig.n_new_experts`; sdp.stages.add_task).
 
     `on_checkpoint(step, policy)` runs with the EMA weights at every validation point, and with
     `checkpoint_every` > 0 also at step 0 and every that many steps (sdp.train.train).
@@ -196,6 +199,7 @@ def run_stage(
         new_expert_ids=new_expert_ids,
         seed=train_cfg.seed,
         replace=stage is not Stage.BASE,
+        n_new_experts=n_new_experts,
     )
     if stage is Stage.TRANSFER and warm_start:
         name = plan.tasks[0]

@@ -7,6 +7,11 @@
 | transfer  | the task's router + obs encoder                          | trunk and every expert                  |
 | fft       | everything (baseline: fine-tune all on the new task)     | -                                       |
 
+k is `ModelConfig.n_new_experts` (4 on the default model), or a stage's own `n_new_experts` (the
+paper appends 8 per new task). A continual stage may also give its task the adapters that transfer
+uses by default (norm adapters, an obs MLP; below): they are the task's own, so older tasks keep
+their actions.
+
 A task whose action dimension is not the trunk's has its own action projections (in Da -> d, out
 d -> Da: sdp/denoiser.py, ActionProjection) inside its obs encoder, so they train with it in
 continual and transfer stages, and the trunk's shared `input_emb` and `head` stay frozen.
@@ -63,6 +68,20 @@ class StagePlan:
     new_expert_ids: list[int] = field(default_factory=list)
 
 
+def stage_new_experts(
+    n_experts: int, n_new_experts: int, stage: Stage | str, override: int | None = None
+) -> int:
+    """Experts per layer that a stage appends: a base stage's pool, a continual or fft stage's new
+    bank (`override`, else the model's `n_new_experts`), none for transfer."""
+    stage = Stage(stage)
+    if override is not None and stage not in (Stage.CONTINUAL, Stage.FFT):
+        raise ValueError(f"n_new_experts applies to continual and fft stages, not to {stage.value}")
+    if override is not None and override < 1:
+        raise ValueError(f"n_new_experts must be >= 1, got {override}")
+    new = n_new_experts if override is None else override
+    return {Stage.BASE: n_experts, Stage.CONTINUAL: new, Stage.FFT: new}.get(stage, 0)
+
+
 def next_expert_ids(policy: SparseDiffusionPolicy, n: int) -> list[int]:
     used = {i for layer in policy.moe_layers for i in layer.expert_ids()}
     start = max(used) + 1 if used else 0
@@ -77,11 +96,15 @@ def add_task(
     new_expert_ids: list[int] | None = None,
     seed: int = 0,
     replace: bool = False,
+    n_new_experts: int | None = None,
 ) -> StagePlan:
     """Add task(s) to the policy for a stage, and set `requires_grad` to match the stage table.
 
     `new_expert_ids` lets a registry hand out ids so that concurrent stages never collide.
     `replace=True` makes a new version of an existing task (new router, obs encoder, normalizer).
+    `n_new_experts` overrides `ModelConfig.n_new_experts` for this continual or fft stage alone (the
+    paper appends 8 per new task; the default model 4): each layer's new bank has that many experts,
+    and the active parameters per token stay the same (top-k of the candidates).
     """
     stage = Stage(stage)
     specs = [specs] if isinstance(specs, TaskSpec) else list(specs)
@@ -98,10 +121,7 @@ def add_task(
             raise ValueError(f"a {stage.value} stage needs existing experts; run a base stage first")
         if names[0] in policy.tasks and not replace:
             raise ValueError(f"task {names[0]!r} exists; pass replace=True for a new version")
-    cfg = policy.cfg
-    n_new = {Stage.BASE: cfg.n_experts, Stage.CONTINUAL: cfg.n_new_experts, Stage.FFT: cfg.n_new_experts}.get(
-        stage, 0
-    )
+    n_new = stage_new_experts(policy.cfg.n_experts, policy.cfg.n_new_experts, stage, n_new_experts)
     if new_expert_ids is None:
         new_expert_ids = next_expert_ids(policy, n_new)
     if len(new_expert_ids) != n_new:

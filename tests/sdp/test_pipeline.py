@@ -66,3 +66,43 @@ def test_cancel_and_bad_keys(small_cfg: ModelConfig) -> None:
     assert e.value.field == "cube_pos"
     spec = task_spec_for("a", synthetic_demos(0, 2, 20), ["object-state"])
     assert spec.obs_keys == ["object"]
+
+
+def test_a_continual_stage_with_its_own_bank_size_and_adapters(small_cfg: ModelConfig) -> None:
+    """`n_new_experts`, norm adapters and an obs MLP in a continual stage: the new bank has that many
+    experts in every layer, the task owns (and trains) the adapters, the older task's actions do not
+    change, and a policy rebuilt from the artifacts reproduces the new task's golden actions."""
+    policy = SparseDiffusionPolicy(small_cfg)
+    base = run_stage(policy, "base", {"a": synthetic_demos(0, 5, 30)}, FAST)
+    obs, golden_a = golden_tensors(base.outputs.tasks[0].golden)
+    cont = run_stage(
+        policy,
+        "continual",
+        {"b": synthetic_demos(1, 5, 30)},
+        FAST,
+        n_new_experts=3,
+        norm_adapters=True,
+        encoder_hidden=16,
+    )
+    assert small_cfg.n_new_experts != 3
+    assert len(cont.plan_expert_ids) == 3
+    assert len(cont.outputs.experts) == small_cfg.n_layer * 3
+    assert all(r.candidates[-3:] == cont.plan_expert_ids for r in (m.routers["b"] for m in policy.moe_layers))
+    enc = policy.denoiser.obs_encoders["b"]
+    assert enc.norms is not None and enc.mlp is not None and enc.norms.abs().sum() > 0  # trained
+    assert policy.denoiser.obs_encoders["a"].norms is None
+    got = policy.predict_action(obs, "a", generator=torch.Generator().manual_seed(1234))
+    assert torch.equal(got, golden_a)
+    rec = cont.outputs.tasks[0]
+    alone = build_policy(
+        small_cfg, base.outputs.trunk, base.outputs.experts + cont.outputs.experts, [rec.artifacts]
+    )
+    obs_b, golden_b = golden_tensors(rec.golden)
+    assert torch.equal(
+        alone.predict_action(obs_b, "b", generator=torch.Generator().manual_seed(1234)), golden_b
+    )
+    with pytest.raises(ValueError, match="continual and fft"):
+        run_stage(policy, "transfer", {"c": synthetic_demos(2, 5, 30)}, FAST, n_new_experts=2)
+    with pytest.raises(ValueError, match=">= 1"):
+        run_stage(policy, "continual", {"c": synthetic_demos(2, 5, 30)}, FAST, n_new_experts=0)
+    assert sorted(policy.tasks) == ["a", "b"]
