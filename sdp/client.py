@@ -168,12 +168,14 @@ class Client:
         eval_episodes: int | None = None,
         eval_max_steps: int | None = None,
         eval_seed: int = 0,
+        new_experts: int | None = None,
     ) -> dict[str, Any]:
         """Queue a learning stage for `task`. `eval_every` (steps) records the stage's success curve,
         `eval_episodes` per point, each capped at `eval_max_steps` env steps, on
         `eval_seed`'s episodes. `dataset` is a local HDF5 path (uploaded first) or the
         id of an uploaded dataset. `mode`: auto (base on an empty registry, else continual),
-        continual, or transfer (router only). Returns {"job_id", "status", ...}; with a local file
+        continual, or transfer (router only). `new_experts`: experts per layer a continual stage
+        appends (default: the model's n_new_experts). Returns {"job_id", "status", ...}; with a local file
         the upload's answer is under "dataset"."""
         upload = None
         if _is_dataset_id(dataset):
@@ -196,6 +198,8 @@ class Client:
                 eval_max_steps=eval_max_steps,
                 eval_seed=eval_seed,
             )
+        if new_experts is not None:
+            body["new_experts"] = new_experts
         job = self._json("POST", f"/tasks/{_seg(task)}/learn", json=body)
         if upload is not None:
             job.setdefault("dataset", upload)

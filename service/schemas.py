@@ -129,6 +129,15 @@ class LearnRequest(Request):
         description="Optimizer steps; null: the worker's default.",
         examples=[3000],
     )
+    new_experts: int | None = Field(
+        default=None,
+        ge=1,
+        le=64,
+        description="Experts per layer that a continual stage appends for this task; null: the model's "
+        "n_new_experts (4 on the default model; the paper appends 8). More experts give the task more capacity of "
+        "its own at the same active parameters per token (top-k). 422 for a base or transfer stage.",
+        examples=[8],
+    )
     evaluate_episodes: int | None = Field(
         default=None,
         ge=0,

@@ -138,7 +138,8 @@ def learn(rt: Runtime, job: JobInfo, monitor: Monitor, send: Send) -> dict[str, 
     monitor.write({"phase": "loading"})
     demos = rt.demos(p["dataset"], obs_keys)
     policy, lib = rt.library_policy(task, mode, ModelConfig(**rt.ws.model_config_overrides))
-    n_new = {"base": policy.cfg.n_experts, "continual": policy.cfg.n_new_experts}.get(lib.mode, 0)
+    own_bank = int(p["new_experts"]) if p.get("new_experts") and lib.mode == "continual" else None
+    n_new = {"base": policy.cfg.n_experts, "continual": own_bank or policy.cfg.n_new_experts}.get(lib.mode, 0)
     ids = rt.retry(lambda: reg.allocate_expert_ids(job.id, n_new), "allocating expert ids") if n_new else []
     cfg = train_config(rt, p.get("steps"))
     eval_every = int(p.get("eval_every") or 0)
@@ -167,6 +168,7 @@ def learn(rt: Runtime, job: JobInfo, monitor: Monitor, send: Send) -> dict[str, 
         obs_keys={task: obs_keys},
         envs={task: p.get("env")},
         new_expert_ids=ids or None,
+        n_new_experts=own_bank,
         progress=monitor.train_progress,
         should_cancel=monitor.should_cancel,
         on_checkpoint=curve.hook if curve else None,

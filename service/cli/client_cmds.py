@@ -100,6 +100,17 @@ def learn(
             "--eval-episodes", min=1, show_default=False, help="Episodes per curve point. Default: 10."
         ),
     ] = None,
+    new_experts: Annotated[
+        int | None,
+        typer.Option(
+            "--new-experts",
+            min=1,
+            max=64,
+            show_default=False,
+            help="Experts per layer that a continual stage appends for the task. Default: the model's "
+            "n_new_experts (4; the paper appends 8).",
+        ),
+    ] = None,
     no_wait: Annotated[
         bool, typer.Option("--no-wait", help="Queue the job, print its id, and return at once.")
     ] = False,
@@ -126,6 +137,7 @@ def learn(
             evaluate_episodes=evaluate,
             eval_every=eval_every,
             eval_episodes=eval_episodes,
+            new_experts=new_experts,
         )
         up = job.get("dataset")
         if isinstance(up, dict):

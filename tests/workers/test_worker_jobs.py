@@ -72,7 +72,8 @@ def base(stack: Stack) -> tuple[JobInfo, JobInfo]:
 
 def test_two_stages_at_once_on_two_workers(stack: Stack, base: tuple[JobInfo, JobInfo]) -> None:
     """A base stage, then continual stages for two tasks at the same time on the two workers: each
-    gets its own expert ids, each router sees only its own new experts, and A never changes."""
+    gets its own expert ids, each router sees only its own new experts, and A never changes. C asks
+    for a bank of its own size (`new_experts`), B takes the model's n_new_experts (2 here)."""
     reg = stack.registry
     seen, job_a = base
     assert seen.progress["total_steps"] == BASE_STEPS and "loss" in seen.progress and "eta_s" in seen.progress
@@ -81,7 +82,7 @@ def test_two_stages_at_once_on_two_workers(stack: Stack, base: tuple[JobInfo, Jo
     before = actions(reg, "a")
 
     b = stack.learn("b", dataset_bytes(1), steps=80)
-    c = stack.learn("c", dataset_bytes(2), steps=80)
+    c = stack.learn("c", dataset_bytes(2), steps=80, new_experts=3)
     with pytest.raises(Conflict):  # stages on one task are serialized
         reg.create_job("learn", "b", {"dataset": "x", "mode": "continual"})
     job_b, job_c = stack.wait(b), stack.wait(c)
@@ -91,7 +92,7 @@ def test_two_stages_at_once_on_two_workers(stack: Stack, base: tuple[JobInfo, Jo
     assert job_b.started_at < job_c.finished_at and job_c.started_at < job_b.finished_at
     assert job_b.progress["worker"] != job_c.progress["worker"]
     ids_b, ids_c = job_b.result["experts"], job_c.result["experts"]
-    assert len(ids_b) == len(ids_c) == 2 and not set(ids_b) & set(ids_c)
+    assert len(ids_b) == 2 and len(ids_c) == 3 and not set(ids_b) & set(ids_c)
     assert min(ids_b + ids_c) >= 4  # after the base stage's 0-3 (and what earlier tests allocated)
     assert all(layer == [0, 1, 2, 3, *ids_b] for layer in candidates(reg, "b"))
     assert all(layer == [0, 1, 2, 3, *ids_c] for layer in candidates(reg, "c"))
