@@ -25,6 +25,8 @@ PAIRS = [
     ("stack", "stack/d0-t8-lr1e2-2k", "stack/scratch-lr3-2k"),
     ("stack", "stack/sq-t8-lr1e2", "stack/scratch-lr3"),  # session 11: the lift + can + square library
     ("stack", "stack/sq-t8-lr1e2-s1", "stack/scratch-lr3-s1"),
+    ("stack", "stack/mt-t8-lr1e2", "stack/scratch-lr3"),  # session 13: the multitask base mt-lr3
+    ("stack", "stack/mt-t8-lr1e2-s1", "stack/scratch-lr3-s1"),
     ("bread", "bread/dlib-t8-2k", "bread/scratch-2k"),
     ("bread", "bread/d0-t8", "bread/scratch-lr3"),
     ("bread", "bread/d0-t8-lr1e2", "bread/scratch-lr3"),
@@ -46,6 +48,12 @@ POOLED = [
         ["stack/sq-t8-lr1e2", "stack/sq-t8-lr1e2-s1"],
         ["stack/scratch-lr3", "stack/scratch-lr3-s1"],
     ),
+    (
+        "stack",
+        1000,
+        ["stack/mt-t8-lr1e2", "stack/mt-t8-lr1e2-s1"],
+        ["stack/scratch-lr3", "stack/scratch-lr3-s1"],
+    ),
 ]
 
 # Table A at the defaults: the study's lr-3e-3 chain, lift -> can -> square, and FFT's square arm
@@ -56,6 +64,8 @@ SQUARE_ARMS = [
     ("FFT (fine-tune all)", "square/fft-lr3-6k"),
     ("SDP (continual)", "square/chain-lr3-12k"),
     ("FFT (fine-tune all)", "square/fft-lr3-12k"),
+    # session 13: square's stage with 8 new experts per layer, norm adapters and an obs MLP of its own
+    ("SDP (continual, 8 new experts + adapters)", "square/chain-x8-ad-12k"),
 ]
 
 
