@@ -169,13 +169,16 @@ class Client:
         eval_max_steps: int | None = None,
         eval_seed: int = 0,
         new_experts: int | None = None,
+        adapters: bool | None = None,
     ) -> dict[str, Any]:
         """Queue a learning stage for `task`. `eval_every` (steps) records the stage's success curve,
         `eval_episodes` per point, each capped at `eval_max_steps` env steps, on
         `eval_seed`'s episodes. `dataset` is a local HDF5 path (uploaded first) or the
         id of an uploaded dataset. `mode`: auto (base on an empty registry, else continual),
         continual, or transfer (router only). `new_experts`: experts per layer a continual stage
-        appends (default: the model's n_new_experts). Returns {"job_id", "status", ...}; with a local file
+        appends (default: the model's n_new_experts); `adapters` the task's own adapters (None: the
+        stage's defaults; True: a continual stage gets norm adapters and an obs MLP; False: a
+        transfer stage gets none). Returns {"job_id", "status", ...}; with a local file
         the upload's answer is under "dataset"."""
         upload = None
         if _is_dataset_id(dataset):
@@ -200,6 +203,8 @@ class Client:
             )
         if new_experts is not None:
             body["new_experts"] = new_experts
+        if adapters is not None:
+            body["adapters"] = adapters
         job = self._json("POST", f"/tasks/{_seg(task)}/learn", json=body)
         if upload is not None:
             job.setdefault("dataset", upload)

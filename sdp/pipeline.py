@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from typing import Any
 
 from sdp.artifacts import StageOutputs, export_stage
 from sdp.config import VISION_TEMPERATURE, ModelConfig, TaskSpec, TrainConfig
@@ -37,6 +38,29 @@ TRANSFER_FFN_ADAPTER_DIVISOR = 4
 def transfer_ffn_adapter(cfg: ModelConfig) -> int:
     """The FFN adapters' width r that a transfer stage gives its task by default."""
     return max(1, cfg.n_emb // TRANSFER_FFN_ADAPTER_DIVISOR)
+
+
+# A continual stage asked for adapters (`adapter_options(stage, True)`, the learn body's `adapters`)
+# gives its task norm adapters and a residual MLP this wide in its obs encoder, ahead of the frozen
+# cond_encoder. docs/transfer_study.md, session 13: with 8 new experts per layer, square's 12,000-step
+# stage after lift and can.
+CONTINUAL_ADAPTER_HIDDEN = 256
+
+
+def adapter_options(stage: Stage | str, adapters: bool | None) -> dict[str, Any]:
+    """run_stage keywords for a stage's own adapters: None keeps the stage's defaults (transfer:
+    norm adapters, obs MLP and FFN adapters; continual: none). True gives a continual stage norm
+    adapters and an obs MLP of CONTINUAL_ADAPTER_HIDDEN (transfer has them already). False gives a
+    transfer stage none: routers and a linear obs encoder only, the paper's router-only transfer.
+    Base and fft stages train everything and take no adapters."""
+    if adapters is None:
+        return {}
+    stage = Stage(stage)
+    if stage in (Stage.BASE, Stage.FFT):
+        raise ValueError(f"adapters: a {stage.value} stage trains every parameter; it takes no adapters")
+    if stage is Stage.CONTINUAL:
+        return {"norm_adapters": True, "encoder_hidden": CONTINUAL_ADAPTER_HIDDEN} if adapters else {}
+    return {} if adapters else {"norm_adapters": False, "encoder_hidden": 0, "ffn_adapter": 0}
 
 
 # A continual stage for a task of another embodiment (its action dim is not the trunk's: it has its

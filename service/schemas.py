@@ -138,6 +138,15 @@ class LearnRequest(Request):
         "its own at the same active parameters per token (top-k). 422 for a base or transfer stage.",
         examples=[8],
     )
+    adapters: bool | None = Field(
+        default=None,
+        description="The task's own adapters: null keeps the stage's defaults (transfer: norm adapters, an obs "
+        "MLP and FFN adapters; continual: none). true gives a continual stage norm adapters (its own scale and "
+        "shift after each trunk LayerNorm) and a residual MLP (Do -> 256 -> d) in its obs encoder; false gives a "
+        "transfer stage none (routers and a linear obs encoder: the paper's router-only transfer). Older tasks "
+        "keep their actions either way. 422 for a base stage.",
+        examples=[True],
+    )
     evaluate_episodes: int | None = Field(
         default=None,
         ge=0,

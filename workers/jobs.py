@@ -19,7 +19,7 @@ from celery.exceptions import SoftTimeLimitExceeded
 from sdp.bundle import load_bundle
 from sdp.config import ModelConfig, TrainConfig
 from sdp.data.types import DatasetError
-from sdp.pipeline import run_stage
+from sdp.pipeline import adapter_options, run_stage
 from sdp.sim.envs import simulator_for
 from sdp.sim.evaluate import evaluate as run_rollouts
 from sdp.train import Cancelled
@@ -169,6 +169,7 @@ def learn(rt: Runtime, job: JobInfo, monitor: Monitor, send: Send) -> dict[str, 
         envs={task: p.get("env")},
         new_expert_ids=ids or None,
         n_new_experts=own_bank,
+        **adapter_options(lib.mode, p.get("adapters")),
         progress=monitor.train_progress,
         should_cancel=monitor.should_cancel,
         on_checkpoint=curve.hook if curve else None,

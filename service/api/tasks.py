@@ -112,7 +112,7 @@ def learn(
     otherwise; learning an existing task again makes a new version. `obs_keys` null: robomimic's
     standard low-dim set, or, for a dataset without it, every low-dim key it has. 404: unknown dataset.
     422: an `obs_keys` entry the dataset lacks (named), bad bounds, or `eval_every` /
-    `evaluate_episodes` for a task with no simulator, `new_experts` for a stage that is not continual. 409: continual/transfer with no experts yet, or
+    `evaluate_episodes` for a task with no simulator, `new_experts` for a stage that is not continual, `adapters` for a base stage. 409: continual/transfer with no experts yet, or
     a stage for this task already queued or running. A dataset whose actions have another dimension
     than the registry's trunk makes a task with its own action projections."""
     if not TASK_NAME_RE.match(name):
@@ -138,6 +138,8 @@ def learn(
     if len(sizes) > 1:  # a task's cameras share one frame size (sdp.config.TaskSpec.image_size)
         raise ApiError(422, f"the cameras in obs_keys have different frame sizes {sorted(sizes)}", "obs_keys")
     mode = registry.resolve_mode(body.mode)
+    if body.adapters is not None and mode == "base":
+        raise ApiError(422, "adapters: a base stage trains every parameter; it takes no adapters", "adapters")
     if body.new_experts is not None and mode != "continual":
         raise ApiError(
             422,
@@ -164,6 +166,7 @@ def learn(
         "obs_keys": keys,
         "steps": body.steps,
         "new_experts": body.new_experts,
+        "adapters": body.adapters,
         "evaluate_episodes": body.evaluate_episodes,
         "eval_every": body.eval_every,
         "eval_episodes": body.eval_episodes,

@@ -111,6 +111,16 @@ def learn(
             "n_new_experts (4; the paper appends 8).",
         ),
     ] = None,
+    adapters: Annotated[
+        bool | None,
+        typer.Option(
+            "--adapters/--no-adapters",
+            show_default=False,
+            help="The task's own adapters. --adapters: a continual stage gets norm adapters and an obs MLP; "
+            "--no-adapters: a transfer stage trains routers and a linear obs encoder only. Default: the "
+            "stage's own (transfer: adapters; continual: none).",
+        ),
+    ] = None,
     no_wait: Annotated[
         bool, typer.Option("--no-wait", help="Queue the job, print its id, and return at once.")
     ] = False,
@@ -138,6 +148,7 @@ def learn(
             eval_every=eval_every,
             eval_episodes=eval_episodes,
             new_experts=new_experts,
+            adapters=adapters,
         )
         up = job.get("dataset")
         if isinstance(up, dict):

@@ -9,7 +9,7 @@ from sdp.artifacts import build_policy, golden_tensors, load
 from sdp.config import ModelConfig, TrainConfig
 from sdp.data.synthetic import synthetic_demos
 from sdp.data.types import DatasetError
-from sdp.pipeline import run_stage, task_spec_for
+from sdp.pipeline import CONTINUAL_ADAPTER_HIDDEN, adapter_options, run_stage, task_spec_for
 from sdp.policy import SparseDiffusionPolicy
 from sdp.train import Cancelled
 
@@ -106,3 +106,38 @@ def test_a_continual_stage_with_its_own_bank_size_and_adapters(small_cfg: ModelC
     with pytest.raises(ValueError, match=">= 1"):
         run_stage(policy, "continual", {"c": synthetic_demos(2, 5, 30)}, FAST, n_new_experts=0)
     assert sorted(policy.tasks) == ["a", "b"]
+
+
+def test_adapter_options_per_stage() -> None:
+    """The learn body's `adapters`: null keeps each stage's defaults; true adds norm adapters and an
+    obs MLP to a continual stage; false strips a transfer stage to routers and a linear encoder."""
+    for stage in ("base", "continual", "transfer", "fft"):
+        assert adapter_options(stage, None) == {}
+    assert adapter_options("continual", True) == {
+        "norm_adapters": True,
+        "encoder_hidden": CONTINUAL_ADAPTER_HIDDEN,
+    }
+    assert adapter_options("continual", False) == {}
+    assert adapter_options("transfer", True) == {}
+    assert adapter_options("transfer", False) == {
+        "norm_adapters": False,
+        "encoder_hidden": 0,
+        "ffn_adapter": 0,
+    }
+    for stage in ("base", "fft"):
+        with pytest.raises(ValueError, match="takes no adapters"):
+            adapter_options(stage, True)
+
+
+def test_a_transfer_without_adapters_trains_routers_and_a_linear_encoder(small_cfg: ModelConfig) -> None:
+    policy = SparseDiffusionPolicy(small_cfg)
+    run_stage(policy, "base", {"a": synthetic_demos(0, 5, 30)}, FAST)
+    run_stage(
+        policy, "transfer", {"c": synthetic_demos(2, 5, 30)}, FAST, **adapter_options("transfer", False)
+    )
+    enc = policy.denoiser.obs_encoders["c"]
+    assert enc.norms is None and enc.mlp is None and enc.adapters is None
+    trained = {n for n, p in policy.named_parameters() if p.requires_grad}
+    assert trained == {"denoiser.obs_encoders.c.weight", "denoiser.obs_encoders.c.bias"} | {
+        f"denoiser.blocks.{n}.moe.routers.c.weight" for n in range(small_cfg.n_layer)
+    }

@@ -82,7 +82,7 @@ def test_two_stages_at_once_on_two_workers(stack: Stack, base: tuple[JobInfo, Jo
     before = actions(reg, "a")
 
     b = stack.learn("b", dataset_bytes(1), steps=80)
-    c = stack.learn("c", dataset_bytes(2), steps=80, new_experts=3)
+    c = stack.learn("c", dataset_bytes(2), steps=80, new_experts=3, adapters=True)
     with pytest.raises(Conflict):  # stages on one task are serialized
         reg.create_job("learn", "b", {"dataset": "x", "mode": "continual"})
     job_b, job_c = stack.wait(b), stack.wait(c)
@@ -99,6 +99,9 @@ def test_two_stages_at_once_on_two_workers(stack: Stack, base: tuple[JobInfo, Jo
     assert all(layer == [0, 1, 2, 3] for layer in candidates(reg, "a"))
     assert torch.equal(actions(reg, "a"), before)
     assert job_b.result["golden_check"]["ok"] and job_c.result["golden_check"]["ok"]
+    enc_b, enc_c = (reg.task_policy(t)[0].denoiser.obs_encoders[t] for t in ("b", "c"))
+    assert enc_b.norms is None and enc_b.mlp is None
+    assert enc_c.norms is not None and enc_c.mlp is not None and enc_c.norms.abs().sum() > 0  # trained
 
 
 def test_cancel_ends_the_job_and_registers_nothing(stack: Stack, base: object) -> None:
