@@ -39,7 +39,7 @@ from benchmarks.tables import inlib, snapshot  # noqa: E402
 from benchmarks.tables.transfer import table  # noqa: E402
 from sdp.config import ModelConfig, TrainConfig  # noqa: E402
 from sdp.data.robomimic import read_demos, write_demos  # noqa: E402
-from sdp.pipeline import run_stage  # noqa: E402
+from sdp.pipeline import adapter_options, run_stage  # noqa: E402
 from sdp.policy import SparseDiffusionPolicy  # noqa: E402
 from sdp.usage import task_expert_mi  # noqa: E402
 
@@ -447,7 +447,7 @@ def _units() -> list[Unit]:
             "can/chain-lr3",
             12000,
             "continual square after can/chain-lr3, 8 new experts, norm adapters, obs MLP 256, 12,000 steps",
-            stage_opts={"n_new_experts": 8, "norm_adapters": True, "encoder_hidden": 256},
+            stage_opts={"n_new_experts": 8, **adapter_options("continual", True)},
             curve_every=3000,
             eval_old=("lift", "can"),
         )

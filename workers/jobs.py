@@ -22,6 +22,7 @@ from sdp.data.types import DatasetError
 from sdp.pipeline import adapter_options, run_stage
 from sdp.sim.envs import simulator_for
 from sdp.sim.evaluate import evaluate as run_rollouts
+from sdp.stages import stage_new_experts
 from sdp.train import Cancelled
 from service.registry import JobInfo, NotFound, RegistryError
 from workers.children import children_allowed
@@ -139,7 +140,7 @@ def learn(rt: Runtime, job: JobInfo, monitor: Monitor, send: Send) -> dict[str, 
     demos = rt.demos(p["dataset"], obs_keys)
     policy, lib = rt.library_policy(task, mode, ModelConfig(**rt.ws.model_config_overrides))
     own_bank = int(p["new_experts"]) if p.get("new_experts") and lib.mode == "continual" else None
-    n_new = {"base": policy.cfg.n_experts, "continual": own_bank or policy.cfg.n_new_experts}.get(lib.mode, 0)
+    n_new = stage_new_experts(policy.cfg.n_experts, policy.cfg.n_new_experts, lib.mode, own_bank)
     ids = rt.retry(lambda: reg.allocate_expert_ids(job.id, n_new), "allocating expert ids") if n_new else []
     cfg = train_config(rt, p.get("steps"))
     eval_every = int(p.get("eval_every") or 0)

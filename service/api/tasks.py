@@ -111,8 +111,9 @@ def learn(
     """Queue a learn job. `auto` runs a base stage on an empty registry and a continual stage
     otherwise; learning an existing task again makes a new version. `obs_keys` null: robomimic's
     standard low-dim set, or, for a dataset without it, every low-dim key it has. 404: unknown dataset.
-    422: an `obs_keys` entry the dataset lacks (named), bad bounds, or `eval_every` /
-    `evaluate_episodes` for a task with no simulator, `new_experts` for a stage that is not continual, `adapters` for a base stage. 409: continual/transfer with no experts yet, or
+    422: an `obs_keys` entry the dataset lacks (named), bad bounds, `eval_every` /
+    `evaluate_episodes` for a task with no simulator, `new_experts` for a stage that is not
+    continual, or `adapters` for a base stage. 409: continual/transfer with no experts yet, or
     a stage for this task already queued or running. A dataset whose actions have another dimension
     than the registry's trunk makes a task with its own action projections."""
     if not TASK_NAME_RE.match(name):
