@@ -452,6 +452,22 @@ def _units() -> list[Unit]:
             eval_old=("lift", "can"),
         )
     )
+    # Session 14: the same with the task's own copy of the trunk's dense path (attention,
+    # cond_encoder, embeddings, action projections: sdp/denoiser.py, TaskTrunk), started from the
+    # shared one: what FFT moves beyond the experts, for square alone (lift and can keep theirs).
+    u.append(
+        Unit(
+            "square/chain-x8-ad-tr-12k",
+            "square",
+            "continual",
+            "can/chain-lr3",
+            12000,
+            "continual square after can/chain-lr3, 8 new experts, adapters, own trunk copy, 12,000 steps",
+            stage_opts={"n_new_experts": 8, "own_trunk": True, **adapter_options("continual", True)},
+            curve_every=3000,
+            eval_old=("lift", "can"),
+        )
+    )
     # Deliver 1's "richer library": stack by the default transfer from lift + can + square (the
     # 12,000-step square stage), against the lift + can library's arms above (same seeds, same steps).
     # Session 12: the other "richer library", a multitask base, with today's defaults. `mt` above

@@ -32,6 +32,7 @@ class TaskSpec:
     encoder_hidden: int = 0  # obs encoder: 0 = one linear map; h > 0 adds a residual MLP (Do -> h -> d)
     norm_adapters: bool = False  # own scale and shift after each of the trunk's LayerNorms (see denoiser.py)
     ffn_adapter: int = 0  # r > 0: an own always-on MLP d -> r -> d beside each layer's MoE (see denoiser.py)
+    own_trunk: bool = False  # own copy of the trunk's attention, cond_encoder and embeddings (denoiser.py)
     action_names: list[str] | None = None  # one name per action dimension (None: unnamed)
     cameras: list[str] = field(default_factory=list)  # camera keys (`agentview_image`), uint8 H x W x 3
     image_size: tuple[int, int] = (84, 84)  # (H, W) of every camera's frames

@@ -4,7 +4,8 @@ Action tokens go through causal self-attention; the memory they cross-attend to 
 [diffusion-time token, observation tokens]. Each task has its own observation encoder (the input
 projection), so tasks may observe different things. A task whose action dimension is not the
 trunk's has its own action projections too (`ActionProjection`), so tasks may act on different
-robots. Everything else here is the shared trunk.
+robots. A task may also own a copy of the trunk's dense path (`TaskTrunk`: attention, condition
+encoder, embeddings). Everything else here is the shared trunk.
 """
 
 from __future__ import annotations
@@ -52,6 +53,54 @@ class FFNAdapter(nn.Sequential):
         nn.init.zeros_(self[2].weight)  # its bias starts at zero too (sdp.nn.Linear)
 
 
+class TaskTrunk(nn.Module):
+    """A task's own copy of the trunk's dense path: every block's self- and cross-attention, the
+    condition encoder, the two position embeddings (and, in the task's `ActionProjection`, the
+    action projections). `Denoiser.add_obs_encoder` starts it equal to the shared modules, so a new
+    task computes what it computed on the shared trunk until it trains.
+
+    It lets a continual stage move, for its own task, what fine-tuning everything (fft) moves,
+    while older tasks keep running the shared modules, frozen, and so keep their actions. The
+    LayerNorms stay shared (norm adapters give a task its own scale and shift), and so do the
+    experts: the MoE layers remain what tasks share and grow. On the default model (d = 128,
+    4 layers) it is 661,760 numbers: 8 attention sublayers of 4 d^2 + 4 d, a cond_encoder of
+    8 d^2 + 5 d, and (H + 1 + To) d of embeddings.
+    """
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        d, L = cfg.n_emb, cfg.n_layer
+        self.self_attn = nn.ModuleList(Attention(d, cfg.n_head, cfg.p_drop) for _ in range(L))
+        self.cross_attn = nn.ModuleList(Attention(d, cfg.n_head, cfg.p_drop) for _ in range(L))
+        self.cond_encoder = nn.Sequential(Linear(d, 4 * d), Mish(), Linear(4 * d, d))
+        self.pos_emb = nn.Parameter(torch.zeros(1, cfg.horizon, d))
+        self.cond_pos_emb = nn.Parameter(torch.zeros(1, 1 + cfg.n_obs_steps, d))
+
+    @torch.no_grad()
+    def copy_from(self, den: Denoiser) -> None:
+        """Set every tensor to the shared trunk's."""
+        for n, block in enumerate(den.blocks):
+            self.self_attn[n].load_state_dict(block.self_attn.state_dict())
+            self.cross_attn[n].load_state_dict(block.cross_attn.state_dict())
+        self.cond_encoder.load_state_dict(den.cond_encoder.state_dict())
+        self.pos_emb.copy_(den.pos_emb)
+        self.cond_pos_emb.copy_(den.cond_pos_emb)
+
+
+@dataclass
+class TrunkParts:
+    """The dense modules one task runs: its `TaskTrunk`'s, or the shared trunk's."""
+
+    self_attn: list[Attention]
+    cross_attn: list[Attention]
+    cond_encoder: nn.Module
+    pos_emb: Tensor  # (1, H, d)
+    cond_pos_emb: Tensor  # (1, 1 + To, d)
+
+    def attn(self, n: int) -> tuple[Attention, Attention]:
+        return self.self_attn[n], self.cross_attn[n]
+
+
 class ObsEncoder(Linear):
     """A task's own input modules: a linear map Do -> d, plus (hidden > 0) a residual MLP, plus
     (n_norms > 0) norm adapters, plus (n_adapters > 0) FFN adapters, plus (`vision`) its cameras'
@@ -80,7 +129,8 @@ class ObsEncoder(Linear):
     `action` (an ActionProjection, or None for a task of the trunk's action dimension) lives here
     so that it is saved, loaded, frozen and trained with the task's other own modules: it travels in
     the task's `obs_encoder` artifact (sdp/artifacts.py), and a task without one saves exactly the
-    tensors it saved before.
+    tensors it saved before. `trunk` (a TaskTrunk, or None) lives here for the same reasons; a task
+    with one has an ActionProjection too, whatever its action dimension.
     """
 
     def __init__(
@@ -108,6 +158,7 @@ class ObsEncoder(Linear):
         self.adapters: nn.ModuleList | None = None
         if n_adapters > 0 and adapter_width > 0:
             self.adapters = nn.ModuleList(FFNAdapter(out_features, adapter_width) for _ in range(n_adapters))
+        self.trunk: TaskTrunk | None = None  # set by Denoiser.add_obs_encoder for `own_trunk` tasks
 
     def forward(
         self, x: Tensor, images: dict[str, Tensor] | None = None, shared: CameraEncoder | None = None
@@ -144,12 +195,15 @@ class DecoderBlock(nn.Module):
         record: RoutingRecord | None,
         norms: Tensor | None = None,
         adapter: FFNAdapter | None = None,
+        attn: tuple[Attention, Attention] | None = None,
     ) -> Tensor:
         """`norms` (3, 2, d): the task's norm adapters for ln1, ln2, ln3 (None: the shared norms);
-        `adapter`: the task's FFN adapter of this layer, beside the MoE (None: the MoE alone)."""
+        `adapter`: the task's FFN adapter of this layer, beside the MoE (None: the MoE alone);
+        `attn`: the task's own (self, cross) attention of this layer (None: the block's)."""
+        sa, ca = (self.self_attn, self.cross_attn) if attn is None else attn
         h = adapt(self.ln1(x), norms, 0)
-        x = x + self.drop(self.self_attn(h, h, self_mask))
-        x = x + self.drop(self.cross_attn(adapt(self.ln2(x), norms, 1), mem, mem_mask))
+        x = x + self.drop(sa(h, h, self_mask))
+        x = x + self.drop(ca(adapt(self.ln2(x), norms, 1), mem, mem_mask))
         h = adapt(self.ln3(x), norms, 2)
         if adapter is None:
             return x + self.drop(self.moe(h, task, aux, record))
@@ -164,12 +218,14 @@ class DecoderBlock(nn.Module):
         norms: Tensor | None,
         table: ExpertTable | None,
         adapter: FFNAdapter | None = None,
+        attn: tuple[Attention, Attention] | None = None,
     ) -> Tensor:
         """Inference: `forward` with the cross-attention keys and values given, mem_kv (B, 1+To, 2d),
         and the MoE's candidates checked once per chunk (`table`; None: the layer's own path)."""
+        sa, ca = (self.self_attn, self.cross_attn) if attn is None else attn
         h = adapt(self.ln1(x), norms, 0)
-        x = x + self.self_attn.attend(h, None, cond.self_bias)
-        x = x + self.cross_attn.attend(adapt(self.ln2(x), norms, 1), mem_kv, cond.mem_bias)
+        x = x + sa.attend(h, None, cond.self_bias)
+        x = x + ca.attend(adapt(self.ln2(x), norms, 1), mem_kv, cond.mem_bias)
         h = adapt(self.ln3(x), norms, 2)
         if table is None:
             y = self.moe(h, task, None, cond.record)  # (B, H, d)
@@ -224,7 +280,7 @@ class Denoiser(nn.Module):
         # per task: the observation encoder
         self.obs_encoders = nn.ModuleDict()
         # inference caches (not state): time tokens' keys and values, fused steps per task
-        self._time_kv: dict[tuple[int, ...], tuple[tuple, list[Tensor]]] = {}
+        self._time_kv: dict[tuple[str | None, tuple[int, ...]], tuple[tuple, list[Tensor]]] = {}
         self._native: dict[str, tuple[tuple, list[tuple[Tensor, int, int]], DenoiseStep]] = {}
         # vision_shared: one camera encoder for every task, part of the trunk (sdp/vision.py)
         self.vision = CameraEncoder(cfg) if cfg.vision_shared else None
@@ -241,7 +297,8 @@ class Denoiser(nn.Module):
 
     def add_obs_encoder(self, spec: TaskSpec) -> ObsEncoder:
         n_norms = 3 * self.cfg.n_layer + 1 if spec.norm_adapters else 0
-        own_action = spec.action_dim if spec.action_dim != self.cfg.action_dim else 0
+        other_dim = spec.action_dim != self.cfg.action_dim
+        own_action = spec.action_dim if other_dim or spec.own_trunk else 0
         vision = TaskVision(spec, self.cfg) if spec.cameras else None
         enc = ObsEncoder(
             spec.obs_dim,
@@ -253,8 +310,22 @@ class Denoiser(nn.Module):
             n_adapters=self.cfg.n_layer if spec.ffn_adapter > 0 else 0,
             adapter_width=spec.ffn_adapter,
         )
+        if spec.own_trunk:
+            enc.trunk = TaskTrunk(self.cfg).to(self.pos_emb.device)
+            enc.trunk.copy_from(self)
+            if not other_dim and enc.action is not None:  # the trunk's own projections, copied too
+                enc.action.input.load_state_dict(self.input_emb.state_dict())
+                enc.action.output.load_state_dict(self.head.state_dict())
         self.obs_encoders[spec.name] = enc
         return enc
+
+    def parts(self, task: str | None) -> TrunkParts:
+        """The attention, cond_encoder and embeddings that `task` runs (None: the shared ones)."""
+        own = None if task is None else self.obs_encoders[task].trunk
+        if own is None:
+            sa, ca = [b.self_attn for b in self.blocks], [b.cross_attn for b in self.blocks]
+            return TrunkParts(sa, ca, self.cond_encoder, self.pos_emb, self.cond_pos_emb)
+        return TrunkParts(list(own.self_attn), list(own.cross_attn), own.cond_encoder, own.pos_emb, own.cond_pos_emb)
 
     # -- inference: the memory once per chunk, then the steps ----------------------------------------
     def fixed_tokens(self, obs: Tensor, task: str, images: dict[str, Tensor] | None = None) -> Tensor:
@@ -293,11 +364,12 @@ class Denoiser(nn.Module):
         """
         fixed = self.fixed_tokens(obs, task, images)  # (B, S-1, d)
         B, S1 = fixed.shape[:2]
-        fixed = self.cond_encoder(fixed + self.cond_pos_emb[:, 1:])  # (B, S-1, d)
+        parts = self.parts(task)
+        fixed = parts.cond_encoder(fixed + parts.cond_pos_emb[:, 1:])  # (B, S-1, d)
         steps = len(timesteps)
         mem_kv: list[list[Tensor]] = [[] for _ in range(steps)]  # [step][layer] (B, S, 2d)
-        for block, kv_t in zip(self.blocks, self.time_kv(timesteps, fixed.dtype)):
-            kv_f = block.cross_attn.kv(fixed)  # (B, S-1, 2d)
+        for cross, kv_t in zip(parts.cross_attn, self.time_kv(timesteps, fixed.dtype, task)):
+            kv_f = cross.kv(fixed)  # (B, S-1, 2d)
             two_d = kv_f.shape[-1]
             full = torch.cat(
                 [kv_t[:, None].expand(steps, B, 1, two_d), kv_f[None].expand(steps, B, S1, two_d)], dim=2
@@ -319,20 +391,23 @@ class Denoiser(nn.Module):
             cond.native = self.native_step(cond)
         return cond
 
-    def time_kv(self, timesteps: list[int], dtype: torch.dtype) -> list[Tensor]:
+    def time_kv(self, timesteps: list[int], dtype: torch.dtype, task: str | None = None) -> list[Tensor]:
         """Per block, the cross-attention keys and values of the time tokens of `timesteps`,
-        (steps, 1, 2d). They depend on the steps and the trunk only, not on the request: kept at
-        inference until one of the weights they come from changes."""
-        params = [*self.cond_encoder.parameters(), self.cond_pos_emb]
-        params += [p for b in self.blocks for p in b.cross_attn.kv.parameters()]
-        key = (tuple(timesteps), dtype, *((id(p), p._version, p.data_ptr()) for p in params))
+        (steps, 1, 2d). They depend on the steps and the trunk only (the task's own, for a task with
+        a TaskTrunk), not on the request: kept at inference until one of the weights they come from
+        changes."""
+        parts = self.parts(task)
+        owner = task if parts.cond_encoder is not self.cond_encoder else None
+        params = [*parts.cond_encoder.parameters(), parts.cond_pos_emb]
+        params += [p for a in parts.cross_attn for p in a.kv.parameters()]
+        key = ((owner, tuple(timesteps)), dtype, *((id(p), p._version, p.data_ptr()) for p in params))
         hit = self._time_kv.get(key[0])
         if hit is not None and hit[0] == key:
             return hit[1]
         ts = torch.tensor(timesteps, device=self.cond_pos_emb.device)
         t_tok = self.time_emb(ts).unsqueeze(1).to(dtype)  # (steps, 1, d)
-        t_mem = self.cond_encoder(t_tok + self.cond_pos_emb[:, :1])  # (steps, 1, d)
-        kv = [b.cross_attn.kv(t_mem) for b in self.blocks]  # (steps, 1, 2d) each
+        t_mem = parts.cond_encoder(t_tok + parts.cond_pos_emb[:, :1])  # (steps, 1, d)
+        kv = [a.kv(t_mem) for a in parts.cross_attn]  # (steps, 1, 2d) each
         if not torch.is_grad_enabled():
             self._time_kv[key[0]] = (key, kv)
         return kv
@@ -360,23 +435,23 @@ class Denoiser(nn.Module):
             and all(t._version == v and t.data_ptr() == a for t, v, a in hit[1])
         ):
             return hit[2]
-        proj = enc.action
-        mods = [m for b in self.blocks for m in (b.self_attn.q, b.self_attn.kv, b.self_attn.out)]
-        mods += [m for b in self.blocks for m in (b.cross_attn.q, b.cross_attn.out)]
+        proj, parts = enc.action, self.parts(cond.task)
+        mods = [m for a in parts.self_attn for m in (a.q, a.kv, a.out)]
+        mods += [m for a in parts.cross_attn for m in (a.q, a.out)]
         mods += [] if adapters is None else [m for a in adapters for m in (a[0], a[2])]
         io_mods = (self.input_emb, self.head) if proj is None else (proj.input, proj.output)
         mods += io_mods
         packed = {id(m): kernels.packed_linear(m.weight, m.bias) for m in mods}
         pk = lambda m: packed[id(m)]  # noqa: E731
-        attn = [(pk(b.self_attn.q), pk(b.self_attn.kv), pk(b.self_attn.out)) for b in self.blocks]
-        cross = [(pk(b.cross_attn.q), pk(b.cross_attn.out)) for b in self.blocks]
+        attn = [(pk(a.q), pk(a.kv), pk(a.out)) for a in parts.self_attn]
+        cross = [(pk(a.q), pk(a.out)) for a in parts.cross_attn]
         ads = [
             None if adapters is None else (pk(adapters[n][0]), pk(adapters[n][2]))
             for n in range(len(self.blocks))
         ]
         io = (pk(io_mods[0]), pk(io_mods[1]))
         plain = [p for b in self.blocks for m in (b.ln1, b.ln2, b.ln3) for p in (m.weight, m.bias)]
-        plain += [self.ln_f.weight, self.ln_f.bias, self.pos_emb] + ([] if norms is None else [norms])
+        plain += [self.ln_f.weight, self.ln_f.bias, parts.pos_emb] + ([] if norms is None else [norms])
         plain += [t for m in mods for t in (m.weight, m.bias) if t is not None]
         plain += [b.moe.routers[cond.task].weight for b in self.blocks if isinstance(b.moe, MoELayer)]
         blocks = [
@@ -394,7 +469,7 @@ class Denoiser(nn.Module):
         step = DenoiseStep(
             blocks,
             io[0],
-            self.pos_emb,
+            parts.pos_emb,
             cond.self_bias,
             cond.mem_bias,
             (self.ln_f.weight, self.ln_f.bias),
@@ -438,12 +513,13 @@ class Denoiser(nn.Module):
                 cond.record.choices.append(idx)  # type: ignore[union-attr]
             COUNTER.add(sample.shape[0] * sample.shape[1] * cond.native.n_routed, self.cfg.top_k)
             return eps
-        x = self.action_in(sample, cond.task) + self.pos_emb  # (B, H, d)
+        parts = self.parts(cond.task)
+        x = self.action_in(sample, cond.task) + parts.pos_emb  # (B, H, d)
         norms, adapters = cond.norms, cond.adapters
         for n, block in enumerate(self.blocks):
             blk = None if norms is None else norms[3 * n : 3 * n + 3]
             ad = None if adapters is None else adapters[n]
-            x = block.step(x, cond.mem_kv[i][n], cond.task, cond, blk, cond.moe_tables[n], ad)
+            x = block.step(x, cond.mem_kv[i][n], cond.task, cond, blk, cond.moe_tables[n], ad, parts.attn(n))
         return self.action_out(adapt(self.ln_f(x), norms, -1), cond.task)  # (B, H, Da)
 
     # -- training (and any single call) -----------------------------------------------------------
@@ -459,16 +535,17 @@ class Denoiser(nn.Module):
     ) -> Tensor:
         """sample (B, H, Da), timestep (B,), obs (B, To, Do) normalised, images {camera: (B, To, H, W,
         3) uint8} for a task with cameras -> predicted noise (B, H, Da)."""
-        x = self.drop(self.action_in(sample, task) + self.pos_emb)  # (B, H, d)
+        parts = self.parts(task)
+        x = self.drop(self.action_in(sample, task) + parts.pos_emb)  # (B, H, d)
         t_tok = self.time_emb(timestep).unsqueeze(1).to(x.dtype)  # (B, 1, d)
         enc = self.obs_encoders[task]
         o_tok = enc(obs, images, self.vision)  # (B, To, d)
         norms, adapters = enc.norms, enc.adapters  # (3 n_layer + 1, 2, d) or None; n_layer or None
-        mem = self.cond_encoder(
-            self.drop(torch.cat([t_tok, o_tok], dim=1) + self.cond_pos_emb)
+        mem = parts.cond_encoder(
+            self.drop(torch.cat([t_tok, o_tok], dim=1) + parts.cond_pos_emb)
         )  # (B, 1+To, d)
         for n, block in enumerate(self.blocks):
             blk = None if norms is None else norms[3 * n : 3 * n + 3]
             ad = None if adapters is None else adapters[n]
-            x = block(x, mem, task, self.self_mask, self.mem_mask, aux, record, blk, ad)
+            x = block(x, mem, task, self.self_mask, self.mem_mask, aux, record, blk, ad, parts.attn(n))
         return self.action_out(adapt(self.ln_f(x), norms, -1), task)  # (B, H, Da)

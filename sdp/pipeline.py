@@ -170,6 +170,7 @@ def run_stage(
     ffn_adapter: int | None = None,
     vision_temperature: float | None = None,
     n_new_experts: int | None = None,
+    own_trunk: bool = False,
 ) -> StageResult:
     """Add the task(s) in `demos` to `policy` for `stage`, train, compute usage, and package it all.
 
@@ -184,7 +185,10 @@ def run_stage(
     always-on MLP d -> r -> d beside each layer's MoE (sdp/denoiser.py, FFNAdapter; default:
     `transfer_ffn_adapter(cfg)` for transfer (32 on the default model), none otherwise).
     `n_new_experts` sets the experts per layer that this continual or fft stage appends (default:
-    `ModelConfig.n_new_experts`; sdp.stages.add_task).
+    `ModelConfig.n_new_experts`; sdp.stages.add_task). `own_trunk` (continual stages only) gives the
+    new task its own copy of the trunk's attention, cond_encoder, embeddings and action projections,
+    started from the shared ones and trained with its experts (sdp/denoiser.py, TaskTrunk): what fft
+    moves, for the new task alone.
 
     `on_checkpoint(step, policy)` runs with the EMA weights at every validation point, and with
     `checkpoint_every` > 0 also at step 0 and every that many steps (sdp.train.train).
@@ -195,6 +199,8 @@ def run_stage(
     stage = Stage(stage)
     if ffn_adapter is not None and ffn_adapter < 0:  # set on the spec after its checks ran
         raise ValueError(f"ffn_adapter must be >= 0, got {ffn_adapter}")
+    if own_trunk and stage is not Stage.CONTINUAL:
+        raise ValueError(f"own_trunk applies to continual stages, not to {stage.value}")
     if norm_adapters is None:
         norm_adapters = stage is Stage.TRANSFER
     specs, train_sets, val_sets, norms = [], {}, {}, {}
@@ -205,7 +211,7 @@ def run_stage(
             other_arm = stage is Stage.CONTINUAL and spec.action_dim != policy.cfg.action_dim
             hidden = TRANSFER_ENCODER_HIDDEN if stage is Stage.TRANSFER else 0
             hidden = OWN_ACTION_ENCODER_HIDDEN if other_arm else hidden
-        spec.encoder_hidden, spec.norm_adapters = hidden, norm_adapters
+        spec.encoder_hidden, spec.norm_adapters, spec.own_trunk = hidden, norm_adapters, own_trunk
         default_ffn = transfer_ffn_adapter(policy.cfg) if stage is Stage.TRANSFER else 0
         spec.ffn_adapter = default_ffn if ffn_adapter is None else ffn_adapter
         if spec.cameras and vision_temperature is not None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+from sdp import kernels
 from sdp.artifacts import build_policy, golden_tensors, load
 from sdp.config import ModelConfig, TrainConfig
 from sdp.data.synthetic import synthetic_demos
@@ -141,3 +142,78 @@ def test_a_transfer_without_adapters_trains_routers_and_a_linear_encoder(small_c
     assert trained == {"denoiser.obs_encoders.c.weight", "denoiser.obs_encoders.c.bias"} | {
         f"denoiser.blocks.{n}.moe.routers.c.weight" for n in range(small_cfg.n_layer)
     }
+
+
+def test_a_continual_stage_with_its_own_trunk(small_cfg: ModelConfig, monkeypatch: pytest.MonkeyPatch) -> None:
+    """`own_trunk`: the new task gets a copy of the trunk's attention, cond_encoder, embeddings and
+    action projections, started equal to the shared ones and trained with its experts; the shared
+    trunk stays frozen and bit-identical (the older task's golden actions and the trunk artifact do
+    not change); the native step equals the Python path; a policy rebuilt from the artifacts
+    reproduces the new task exactly."""
+    policy = SparseDiffusionPolicy(small_cfg)
+    base = run_stage(policy, "base", {"a": synthetic_demos(0, 5, 30)}, FAST)
+    obs, golden_a = golden_tensors(base.outputs.tasks[0].golden)
+    shared = {n: p.detach().clone() for n, p in policy.denoiser.named_parameters() if "obs_encoders" not in n}
+    cont = run_stage(
+        policy,
+        "continual",
+        {"b": synthetic_demos(1, 5, 30)},
+        FAST,
+        n_new_experts=2,
+        own_trunk=True,
+    )
+    den = policy.denoiser
+    enc = den.obs_encoders["b"]
+    assert enc.trunk is not None and enc.action is not None and den.obs_encoders["a"].trunk is None
+    assert policy.tasks["b"].own_trunk and not policy.tasks["a"].own_trunk
+    # trained, and away from the shared copy it started as
+    assert not torch.equal(enc.trunk.self_attn[0].q.weight, den.blocks[0].self_attn.q.weight)
+    assert not torch.equal(enc.trunk.cond_encoder[0].weight, den.cond_encoder[0].weight)
+    assert not torch.equal(enc.action.output.weight, den.head.weight)
+    trainable = {n for n, p in policy.named_parameters() if p.requires_grad}
+    assert {f"denoiser.obs_encoders.b.trunk.{k}" for k in ("pos_emb", "cond_pos_emb")} <= trainable
+    assert not any(n.startswith(("denoiser.blocks", "denoiser.cond_encoder")) and ".moe." not in n for n in trainable)
+    for n, p in policy.denoiser.named_parameters():
+        if n in shared:
+            assert torch.equal(p, shared[n]), n
+    assert cont.outputs.trunk.sha256 == base.outputs.trunk.sha256
+    assert torch.equal(policy.predict_action(obs, "a", generator=torch.Generator().manual_seed(1234)), golden_a)
+    # the task's active parameters count its own trunk (and projections) in place of the shared ones
+    moe = {id(p) for m in policy.moe_layers for p in m.parameters()}
+    own = {id(p) for p in den.obs_encoders.parameters()}
+    replaced = [*den.parts(None).self_attn, *den.parts(None).cross_attn, den.cond_encoder, den.input_emb, den.head]
+    dense = sum(p.numel() for p in den.parameters() if id(p) not in moe | own)
+    dense -= sum(p.numel() for m in replaced for p in m.parameters()) + den.pos_emb.numel() + den.cond_pos_emb.numel()
+    bank = policy.moe_layers[0].banks[0]
+    per_layer = small_cfg.top_k * sum(p[0].numel() for p in (bank.w1, bank.b1, bank.w2, bank.b2))
+    routers = sum(m.routers["b"].weight.numel() for m in policy.moe_layers)
+    expected = dense + sum(p.numel() for p in enc.parameters()) + routers + small_cfg.n_layer * per_layer
+    assert policy.param_counts("b")["active"] == expected
+    # native step (the default) against the Python path, and the artifacts rebuilt
+    obs_b, golden_b = golden_tensors(cont.outputs.tasks[0].golden)
+    g = lambda: torch.Generator().manual_seed(1234)  # noqa: E731
+    assert torch.equal(policy.predict_action(obs_b, "b", generator=g()), golden_b)
+    monkeypatch.setattr(kernels, "ENABLED", set())  # the torch path, where kernels do not build
+    py = policy.predict_action(obs_b, "b", generator=g())
+    monkeypatch.undo()
+    assert torch.allclose(py, golden_b, atol=1e-5)
+    rec = cont.outputs.tasks[0]
+    alone = build_policy(small_cfg, base.outputs.trunk, base.outputs.experts + cont.outputs.experts, [rec.artifacts])
+    assert alone.tasks["b"].own_trunk
+    assert torch.equal(alone.predict_action(obs_b, "b", generator=g()), golden_b)
+    # inference runs the task's own modules: moving each one moves its actions, on both paths
+    for native in (True, False):
+        if not native:
+            monkeypatch.setattr(kernels, "ENABLED", set())
+        for t in (enc.trunk.cond_encoder[2].bias, enc.trunk.cross_attn[-1].kv.bias, enc.trunk.self_attn[0].q.weight, enc.trunk.pos_emb):
+            keep = t.detach().clone()
+            with torch.no_grad():  # not a constant: LayerNorm would cancel one on the residual path
+                t.add_(torch.randn(t.shape, generator=g()) * 0.5)
+            assert not torch.allclose(policy.predict_action(obs_b, "b", generator=g()), golden_b, atol=1e-3)
+            with torch.no_grad():
+                t.copy_(keep)
+        assert torch.allclose(policy.predict_action(obs_b, "b", generator=g()), golden_b, atol=1e-5)
+        monkeypatch.undo()
+    for stage in ("transfer", "base"):
+        with pytest.raises(ValueError, match="own_trunk applies to continual"):
+            run_stage(policy, stage, {"c": synthetic_demos(2, 5, 30)}, FAST, own_trunk=True)
