@@ -170,6 +170,7 @@ class Client:
         eval_seed: int = 0,
         new_experts: int | None = None,
         adapters: bool | None = None,
+        own_trunk: bool = False,
     ) -> dict[str, Any]:
         """Queue a learning stage for `task`. `eval_every` (steps) records the stage's success curve,
         `eval_episodes` per point, each capped at `eval_max_steps` env steps, on
@@ -178,7 +179,8 @@ class Client:
         continual, or transfer (router only). `new_experts`: experts per layer a continual stage
         appends (default: the model's n_new_experts); `adapters` the task's own adapters (None: the
         stage's defaults; True: a continual stage gets norm adapters and an obs MLP; False: a
-        transfer stage gets none). Returns {"job_id", "status", ...}; with a local file
+        transfer stage gets none); `own_trunk` True gives a continual stage's task its own copy of
+        the trunk's attention and condition encoder (sdp/denoiser.py, TaskTrunk). Returns {"job_id", "status", ...}; with a local file
         the upload's answer is under "dataset"."""
         upload = None
         if _is_dataset_id(dataset):
@@ -205,6 +207,8 @@ class Client:
             body["new_experts"] = new_experts
         if adapters is not None:
             body["adapters"] = adapters
+        if own_trunk:
+            body["own_trunk"] = True
         job = self._json("POST", f"/tasks/{_seg(task)}/learn", json=body)
         if upload is not None:
             job.setdefault("dataset", upload)

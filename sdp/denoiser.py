@@ -325,7 +325,9 @@ class Denoiser(nn.Module):
         if own is None:
             sa, ca = [b.self_attn for b in self.blocks], [b.cross_attn for b in self.blocks]
             return TrunkParts(sa, ca, self.cond_encoder, self.pos_emb, self.cond_pos_emb)
-        return TrunkParts(list(own.self_attn), list(own.cross_attn), own.cond_encoder, own.pos_emb, own.cond_pos_emb)
+        return TrunkParts(
+            list(own.self_attn), list(own.cross_attn), own.cond_encoder, own.pos_emb, own.cond_pos_emb
+        )
 
     # -- inference: the memory once per chunk, then the steps ----------------------------------------
     def fixed_tokens(self, obs: Tensor, task: str, images: dict[str, Tensor] | None = None) -> Tensor:

@@ -112,8 +112,8 @@ def learn(
     otherwise; learning an existing task again makes a new version. `obs_keys` null: robomimic's
     standard low-dim set, or, for a dataset without it, every low-dim key it has. 404: unknown dataset.
     422: an `obs_keys` entry the dataset lacks (named), bad bounds, `eval_every` /
-    `evaluate_episodes` for a task with no simulator, `new_experts` for a stage that is not
-    continual, or `adapters` for a base stage. 409: continual/transfer with no experts yet, or
+    `evaluate_episodes` for a task with no simulator, `new_experts` or `own_trunk` for a stage that
+    is not continual, or `adapters` for a base stage. 409: continual/transfer with no experts yet, or
     a stage for this task already queued or running. A dataset whose actions have another dimension
     than the registry's trunk makes a task with its own action projections."""
     if not TASK_NAME_RE.match(name):
@@ -147,6 +147,12 @@ def learn(
             f"new_experts: a {mode} stage appends no expert bank of its own; it applies to continual stages",
             "new_experts",
         )
+    if body.own_trunk and mode != "continual":
+        raise ApiError(
+            422,
+            f"own_trunk: a {mode} stage keeps the shared trunk; it applies to continual stages",
+            "own_trunk",
+        )
     # a dataset whose actions have another dimension than the trunk's is fine: the task gets its own
     # action projections (sdp/denoiser.py, ActionProjection)
     env = body.env or dataset.env_args.get("env_name") or None
@@ -168,6 +174,7 @@ def learn(
         "steps": body.steps,
         "new_experts": body.new_experts,
         "adapters": body.adapters,
+        "own_trunk": body.own_trunk,
         "evaluate_episodes": body.evaluate_episodes,
         "eval_every": body.eval_every,
         "eval_episodes": body.eval_episodes,

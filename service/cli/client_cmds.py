@@ -121,6 +121,15 @@ def learn(
             "stage's own (transfer: adapters; continual: none).",
         ),
     ] = None,
+    own_trunk: Annotated[
+        bool,
+        typer.Option(
+            "--own-trunk",
+            help="A continual stage gives the task its own copy of the trunk's attention, condition encoder, "
+            "embeddings and action projections, trained with its experts (older tasks keep the shared one). "
+            "For a task far from the first one. Default: the shared, frozen trunk.",
+        ),
+    ] = False,
     no_wait: Annotated[
         bool, typer.Option("--no-wait", help="Queue the job, print its id, and return at once.")
     ] = False,
@@ -149,6 +158,7 @@ def learn(
             eval_episodes=eval_episodes,
             new_experts=new_experts,
             adapters=adapters,
+            own_trunk=own_trunk,
         )
         up = job.get("dataset")
         if isinstance(up, dict):

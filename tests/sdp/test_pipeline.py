@@ -144,7 +144,9 @@ def test_a_transfer_without_adapters_trains_routers_and_a_linear_encoder(small_c
     }
 
 
-def test_a_continual_stage_with_its_own_trunk(small_cfg: ModelConfig, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_continual_stage_with_its_own_trunk(
+    small_cfg: ModelConfig, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """`own_trunk`: the new task gets a copy of the trunk's attention, cond_encoder, embeddings and
     action projections, started equal to the shared ones and trained with its experts; the shared
     trunk stays frozen and bit-identical (the older task's golden actions and the trunk artifact do
@@ -172,18 +174,32 @@ def test_a_continual_stage_with_its_own_trunk(small_cfg: ModelConfig, monkeypatc
     assert not torch.equal(enc.action.output.weight, den.head.weight)
     trainable = {n for n, p in policy.named_parameters() if p.requires_grad}
     assert {f"denoiser.obs_encoders.b.trunk.{k}" for k in ("pos_emb", "cond_pos_emb")} <= trainable
-    assert not any(n.startswith(("denoiser.blocks", "denoiser.cond_encoder")) and ".moe." not in n for n in trainable)
+    assert not any(
+        n.startswith(("denoiser.blocks", "denoiser.cond_encoder")) and ".moe." not in n for n in trainable
+    )
     for n, p in policy.denoiser.named_parameters():
         if n in shared:
             assert torch.equal(p, shared[n]), n
     assert cont.outputs.trunk.sha256 == base.outputs.trunk.sha256
-    assert torch.equal(policy.predict_action(obs, "a", generator=torch.Generator().manual_seed(1234)), golden_a)
+    assert torch.equal(
+        policy.predict_action(obs, "a", generator=torch.Generator().manual_seed(1234)), golden_a
+    )
     # the task's active parameters count its own trunk (and projections) in place of the shared ones
     moe = {id(p) for m in policy.moe_layers for p in m.parameters()}
     own = {id(p) for p in den.obs_encoders.parameters()}
-    replaced = [*den.parts(None).self_attn, *den.parts(None).cross_attn, den.cond_encoder, den.input_emb, den.head]
+    replaced = [
+        *den.parts(None).self_attn,
+        *den.parts(None).cross_attn,
+        den.cond_encoder,
+        den.input_emb,
+        den.head,
+    ]
     dense = sum(p.numel() for p in den.parameters() if id(p) not in moe | own)
-    dense -= sum(p.numel() for m in replaced for p in m.parameters()) + den.pos_emb.numel() + den.cond_pos_emb.numel()
+    dense -= (
+        sum(p.numel() for m in replaced for p in m.parameters())
+        + den.pos_emb.numel()
+        + den.cond_pos_emb.numel()
+    )
     bank = policy.moe_layers[0].banks[0]
     per_layer = small_cfg.top_k * sum(p[0].numel() for p in (bank.w1, bank.b1, bank.w2, bank.b2))
     routers = sum(m.routers["b"].weight.numel() for m in policy.moe_layers)
@@ -198,14 +214,21 @@ def test_a_continual_stage_with_its_own_trunk(small_cfg: ModelConfig, monkeypatc
     monkeypatch.undo()
     assert torch.allclose(py, golden_b, atol=1e-5)
     rec = cont.outputs.tasks[0]
-    alone = build_policy(small_cfg, base.outputs.trunk, base.outputs.experts + cont.outputs.experts, [rec.artifacts])
+    alone = build_policy(
+        small_cfg, base.outputs.trunk, base.outputs.experts + cont.outputs.experts, [rec.artifacts]
+    )
     assert alone.tasks["b"].own_trunk
     assert torch.equal(alone.predict_action(obs_b, "b", generator=g()), golden_b)
     # inference runs the task's own modules: moving each one moves its actions, on both paths
     for native in (True, False):
         if not native:
             monkeypatch.setattr(kernels, "ENABLED", set())
-        for t in (enc.trunk.cond_encoder[2].bias, enc.trunk.cross_attn[-1].kv.bias, enc.trunk.self_attn[0].q.weight, enc.trunk.pos_emb):
+        for t in (
+            enc.trunk.cond_encoder[2].bias,
+            enc.trunk.cross_attn[-1].kv.bias,
+            enc.trunk.self_attn[0].q.weight,
+            enc.trunk.pos_emb,
+        ):
             keep = t.detach().clone()
             with torch.no_grad():  # not a constant: LayerNorm would cancel one on the residual path
                 t.add_(torch.randn(t.shape, generator=g()) * 0.5)

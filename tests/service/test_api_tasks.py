@@ -170,9 +170,14 @@ def test_learn_on_a_populated_registry(populated: Registry, client: TestClient, 
     assert r.json()["kind"] == "transfer" and r.json()["params"]["obs_keys"] == ["object", "robot0_eef_pos"]
     r = client.post("/tasks/d/learn", json={"dataset": sha, "mode": "transfer", "new_experts": 8})
     assert r.status_code == 422 and r.json()["field"] == "new_experts" and "continual" in r.json()["detail"]
-    r = client.post("/tasks/a/learn", json={"dataset": sha, "new_experts": 8, "adapters": True})  # continual
+    r = client.post("/tasks/d/learn", json={"dataset": sha, "mode": "transfer", "own_trunk": True})
+    assert r.status_code == 422 and r.json()["field"] == "own_trunk" and "continual" in r.json()["detail"]
+    r = client.post(
+        "/tasks/a/learn", json={"dataset": sha, "new_experts": 8, "adapters": True, "own_trunk": True}
+    )  # continual
     assert r.status_code == 202 and r.json()["params"]["mode"] == "continual"
     assert r.json()["params"]["new_experts"] == 8 and r.json()["params"]["adapters"] is True
+    assert r.json()["params"]["own_trunk"] is True
     assert [m["task"] for m in broker_messages(settings)] == ["sdp.learn", "sdp.learn"]
 
 
@@ -189,6 +194,8 @@ LEARN_ERRORS = [
     ({"dataset": "SHA", "new_experts": 8}, 422, "new_experts"),  # the registry is empty: a base stage
     ({"dataset": "SHA", "adapters": True}, 422, "adapters"),
     ({"dataset": "SHA", "adapters": "maybe"}, 422, "adapters"),
+    ({"dataset": "SHA", "own_trunk": True}, 422, "own_trunk"),  # a base stage
+    ({"dataset": "SHA", "own_trunk": "maybe"}, 422, "own_trunk"),
     ({"dataset": "SHA", "stpes": 10}, 422, "stpes"),
     ({}, 422, "dataset"),
 ]

@@ -73,7 +73,8 @@ def base(stack: Stack) -> tuple[JobInfo, JobInfo]:
 def test_two_stages_at_once_on_two_workers(stack: Stack, base: tuple[JobInfo, JobInfo]) -> None:
     """A base stage, then continual stages for two tasks at the same time on the two workers: each
     gets its own expert ids, each router sees only its own new experts, and A never changes. C asks
-    for a bank of its own size (`new_experts`), B takes the model's n_new_experts (2 here)."""
+    for a bank of its own size (`new_experts`), its adapters and its own trunk copy (`own_trunk`); B
+    takes the model's n_new_experts (2 here) and the shared trunk."""
     reg = stack.registry
     seen, job_a = base
     assert seen.progress["total_steps"] == BASE_STEPS and "loss" in seen.progress and "eta_s" in seen.progress
@@ -82,7 +83,7 @@ def test_two_stages_at_once_on_two_workers(stack: Stack, base: tuple[JobInfo, Jo
     before = actions(reg, "a")
 
     b = stack.learn("b", dataset_bytes(1), steps=80)
-    c = stack.learn("c", dataset_bytes(2), steps=80, new_experts=3, adapters=True)
+    c = stack.learn("c", dataset_bytes(2), steps=80, new_experts=3, adapters=True, own_trunk=True)
     with pytest.raises(Conflict):  # stages on one task are serialized
         reg.create_job("learn", "b", {"dataset": "x", "mode": "continual"})
     job_b, job_c = stack.wait(b), stack.wait(c)
@@ -100,8 +101,12 @@ def test_two_stages_at_once_on_two_workers(stack: Stack, base: tuple[JobInfo, Jo
     assert torch.equal(actions(reg, "a"), before)
     assert job_b.result["golden_check"]["ok"] and job_c.result["golden_check"]["ok"]
     enc_b, enc_c = (reg.task_policy(t)[0].denoiser.obs_encoders[t] for t in ("b", "c"))
-    assert enc_b.norms is None and enc_b.mlp is None
+    assert enc_b.norms is None and enc_b.mlp is None and enc_b.trunk is None
     assert enc_c.norms is not None and enc_c.mlp is not None and enc_c.norms.abs().sum() > 0  # trained
+    shared = reg.task_policy("c")[0].denoiser.blocks[0].self_attn.q.weight
+    assert enc_c.trunk is not None and not torch.equal(
+        enc_c.trunk.self_attn[0].q.weight, shared
+    )  # its own, trained
 
 
 def test_cancel_ends_the_job_and_registers_nothing(stack: Stack, base: object) -> None:
