@@ -9,8 +9,9 @@
 
 k is `ModelConfig.n_new_experts` (4 on the default model), or a stage's own `n_new_experts` (the
 paper appends 8 per new task). A continual stage may also give its task the adapters that transfer
-uses by default (norm adapters, an obs MLP; below): they are the task's own, so older tasks keep
-their actions.
+uses by default (norm adapters, an obs MLP; below), and its own copy of the trunk's dense path
+(`TaskSpec.own_trunk`: attention, cond_encoder, embeddings, action projections; sdp/denoiser.py,
+TaskTrunk), started from the shared one. Both are the task's own, so older tasks keep their actions.
 
 A task whose action dimension is not the trunk's has its own action projections (in Da -> d, out
 d -> Da: sdp/denoiser.py, ActionProjection) inside its obs encoder, so they train with it in
