@@ -4,8 +4,9 @@ Kinds: `trunk` (attention, norms, embeddings, action head), `expert` (one per la
 `router` (one task's routers in every layer, with their candidates and usage statistics),
 `obs_encoder` and `normalizer` (one per task). A task whose action dimension is not the trunk's
 keeps its own action projections in its `obs_encoder` artifact (tensors `action.input.*` and
-`action.output.*`); a task of the trunk's dimension has none, and its artifact holds exactly the
-tensors it held before such tasks existed. Each is safetensors bytes plus JSON metadata;
+`action.output.*`), and a task with its own trunk copy (`TaskSpec.own_trunk`) keeps that copy
+(`trunk.*`) and its action projections there too; any other task has none of them, and its
+artifact holds exactly the tensors it held before such tasks existed. Each is safetensors bytes plus JSON metadata;
 its identity is the sha256 of the bytes, checked whenever the bytes are read back.
 """
 

@@ -180,7 +180,8 @@ class Client:
         appends (default: the model's n_new_experts); `adapters` the task's own adapters (None: the
         stage's defaults; True: a continual stage gets norm adapters and an obs MLP; False: a
         transfer stage gets none); `own_trunk` True gives a continual stage's task its own copy of
-        the trunk's attention and condition encoder (sdp/denoiser.py, TaskTrunk). Returns {"job_id", "status", ...}; with a local file
+        the trunk's attention, condition encoder, embeddings and action projections
+        (sdp/denoiser.py, TaskTrunk). Returns {"job_id", "status", ...}; with a local file
         the upload's answer is under "dataset"."""
         upload = None
         if _is_dataset_id(dataset):

@@ -33,9 +33,10 @@ class ActionProjection(nn.Module):
     `output` d -> Da in place of its `head`, for a task whose action dimension Da is not the
     trunk's (another arm: e.g. 6 joint positions beside the Panda's 7-dim OSC actions).
 
-    Tasks of the trunk's dimension keep the shared `input_emb` and `head`: they get no projection
-    of their own, so their parameters, artifacts and actions are what they were before a task of
-    another dimension could exist.
+    Tasks of the trunk's dimension keep the shared `input_emb` and `head` (unless they own a
+    `TaskTrunk`, whose copy of them lives here): they get no projection of their own, so their
+    parameters, artifacts and actions are what they were before a task of another dimension could
+    exist.
     """
 
     def __init__(self, action_dim: int, d: int):
@@ -318,6 +319,13 @@ class Denoiser(nn.Module):
                 enc.action.output.load_state_dict(self.head.state_dict())
         self.obs_encoders[spec.name] = enc
         return enc
+
+    def forget_task(self, task: str) -> None:
+        """Drop `task`'s inference caches (its fused step and its time tokens' keys and values), so a
+        new version of the task under the same name never meets the old one's."""
+        self._native.pop(task, None)
+        for key in [k for k in self._time_kv if k[0] == task]:
+            del self._time_kv[key]
 
     def parts(self, task: str | None) -> TrunkParts:
         """The attention, cond_encoder and embeddings that `task` runs (None: the shared ones)."""

@@ -152,6 +152,7 @@ def _drop_task(policy: SparseDiffusionPolicy, task: str) -> None:
     for layer in policy.moe_layers:
         del layer.routers[task]
         layer.clear_caches(task)
+    policy.denoiser.forget_task(task)
     del policy.denoiser.obs_encoders[task]
     del policy.normalizers[task]
     del policy.tasks[task]

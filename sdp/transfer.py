@@ -50,10 +50,14 @@ def shared_cameras(a: TaskSpec, b: TaskSpec) -> list[str]:
 
 
 def pick_source(policy: SparseDiffusionPolicy, spec: TaskSpec) -> str | None:
-    """The existing task to start `spec` from, or None when no task shares an observation key."""
+    """The existing task to start `spec` from, or None when no task shares an observation key.
+
+    A task with its own trunk copy (`TaskSpec.own_trunk`) is never a source: its encoder, routers
+    and action projections were trained against its own attention and cond_encoder, and a transfer
+    task runs the shared trunk, so a copy of them would not start as that task's policy."""
     best, best_dims = None, 0
     for name, other in policy.tasks.items():  # insertion order: later tasks win ties
-        if name == spec.name:
+        if name == spec.name or other.own_trunk:
             continue
         dims = shared_dims(spec, other)
         if dims >= best_dims and dims > 0:

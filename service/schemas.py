@@ -147,13 +147,14 @@ class LearnRequest(Request):
         "keep their actions either way. 422 for a base stage.",
         examples=[True],
     )
-    own_trunk: bool = Field(
-        default=False,
+    own_trunk: bool | None = Field(
+        default=None,
         description="true gives a continual stage's task its own copy of the trunk's attention, condition "
         "encoder, embeddings and action projections, started from the shared ones and trained with its experts "
         "(sdp/denoiser.py, TaskTrunk: 0.66M numbers on the default model). It moves what fine-tuning everything "
         "moves, for this task alone: older tasks keep the shared, frozen trunk and their actions. For tasks far "
-        "from the first one (square after lift and can). 422 unless the stage is continual.",
+        "from the first one (square after lift and can). null or false: the shared trunk. 422 for true unless the "
+        "stage is continual.",
         examples=[False],
     )
     evaluate_episodes: int | None = Field(

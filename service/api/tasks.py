@@ -174,7 +174,7 @@ def learn(
         "steps": body.steps,
         "new_experts": body.new_experts,
         "adapters": body.adapters,
-        "own_trunk": body.own_trunk,
+        "own_trunk": bool(body.own_trunk),
         "evaluate_episodes": body.evaluate_episodes,
         "eval_every": body.eval_every,
         "eval_episodes": body.eval_episodes,

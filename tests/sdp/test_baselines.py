@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from sdp.baselines import TCDPolicy
@@ -34,3 +35,11 @@ def test_tcd_trains_and_matches_sdp_active_parameters(small_cfg: ModelConfig) ->
     obs = tasks["a"][1].get(torch.arange(4))["obs"]
     b = tcd.predict_action(obs, "b", generator=torch.Generator().manual_seed(0))
     assert not torch.equal(a, b)
+
+
+def test_tcd_refuses_an_own_trunk(small_cfg: ModelConfig) -> None:
+    """TCD's forward runs its one shared trunk, so a task's own copy would never train."""
+    spec, _, norm = make_task("a", 0, small_cfg)
+    spec.own_trunk = True
+    with pytest.raises(ValueError, match="own_trunk"):
+        TCDPolicy(small_cfg).register_task(spec, norm)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import pytest
 import torch
 
@@ -12,7 +14,9 @@ from sdp.data.synthetic import synthetic_demos
 from sdp.data.types import DatasetError
 from sdp.pipeline import CONTINUAL_ADAPTER_HIDDEN, adapter_options, run_stage, task_spec_for
 from sdp.policy import SparseDiffusionPolicy
+from sdp.stages import add_task
 from sdp.train import Cancelled
+from sdp.transfer import pick_source
 
 FAST = TrainConfig(steps=10, batch_size=16, warmup_steps=2, progress_every=5)
 
@@ -237,6 +241,19 @@ def test_a_continual_stage_with_its_own_trunk(
                 t.copy_(keep)
         assert torch.allclose(policy.predict_action(obs_b, "b", generator=g()), golden_b, atol=1e-5)
         monkeypatch.undo()
+    # a transfer never starts from a task with its own trunk (it runs the shared one): b's sibling
+    # starts from a, and a new version of b leaves no cache of the old one behind
+    assert pick_source(policy, replace(policy.tasks["b"], name="c")) == "a"
+    assert "b" in policy.denoiser._native and any(k[0] == "b" for k in policy.denoiser._time_kv)
+    add_task(
+        policy,
+        replace(policy.tasks["b"], own_trunk=False),
+        "continual",
+        dict(policy.normalizers),
+        replace=True,
+    )
+    assert not policy.tasks["b"].own_trunk and "b" not in policy.denoiser._native
+    assert not any(k[0] == "b" for k in policy.denoiser._time_kv)
     for stage in ("transfer", "base"):
         with pytest.raises(ValueError, match="own_trunk applies to continual"):
             run_stage(policy, stage, {"c": synthetic_demos(2, 5, 30)}, FAST, own_trunk=True)
