@@ -66,6 +66,8 @@ SQUARE_ARMS = [
     ("FFT (fine-tune all)", "square/fft-lr3-12k"),
     # session 13: square's stage with 8 new experts per layer, norm adapters and an obs MLP of its own
     ("SDP (continual, 8 new experts + adapters)", "square/chain-x8-ad-12k"),
+    # session 14: the same with square's own copy of the trunk's dense path (TaskTrunk, own_trunk)
+    ("SDP (continual, 8 new experts + adapters + own trunk)", "square/chain-x8-ad-tr-12k"),
 ]
 
 

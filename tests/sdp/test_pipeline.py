@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import replace
+from typing import Any
 
 import pytest
 import torch
@@ -19,6 +20,17 @@ from sdp.train import Cancelled
 from sdp.transfer import pick_source
 
 FAST = TrainConfig(steps=10, batch_size=16, warmup_steps=2, progress_every=5)
+
+
+def base_then_continual(cfg: ModelConfig, **opts: Any) -> tuple:
+    """A base stage of task a, then a continual stage of b with `opts`: (policy, base result,
+    continual result, a's golden (obs, actions), the denoiser's shared tensors before the stage)."""
+    policy = SparseDiffusionPolicy(cfg)
+    base = run_stage(policy, "base", {"a": synthetic_demos(0, 5, 30)}, FAST)
+    golden_a = golden_tensors(base.outputs.tasks[0].golden)
+    shared = {n: p.detach().clone() for n, p in policy.denoiser.named_parameters() if "obs_encoders" not in n}
+    cont = run_stage(policy, "continual", {"b": synthetic_demos(1, 5, 30)}, FAST, **opts)
+    return policy, base, cont, golden_a, shared
 
 
 def test_three_stages_make_complete_outputs(small_cfg: ModelConfig) -> None:
@@ -77,17 +89,8 @@ def test_a_continual_stage_with_its_own_bank_size_and_adapters(small_cfg: ModelC
     """`n_new_experts`, norm adapters and an obs MLP in a continual stage: the new bank has that many
     experts in every layer, the task owns (and trains) the adapters, the older task's actions do not
     change, and a policy rebuilt from the artifacts reproduces the new task's golden actions."""
-    policy = SparseDiffusionPolicy(small_cfg)
-    base = run_stage(policy, "base", {"a": synthetic_demos(0, 5, 30)}, FAST)
-    obs, golden_a = golden_tensors(base.outputs.tasks[0].golden)
-    cont = run_stage(
-        policy,
-        "continual",
-        {"b": synthetic_demos(1, 5, 30)},
-        FAST,
-        n_new_experts=3,
-        norm_adapters=True,
-        encoder_hidden=16,
+    policy, base, cont, (obs, golden_a), _ = base_then_continual(
+        small_cfg, n_new_experts=3, norm_adapters=True, encoder_hidden=16
     )
     assert small_cfg.n_new_experts != 3
     assert len(cont.plan_expert_ids) == 3
@@ -156,17 +159,8 @@ def test_a_continual_stage_with_its_own_trunk(
     trunk stays frozen and bit-identical (the older task's golden actions and the trunk artifact do
     not change); the native step equals the Python path; a policy rebuilt from the artifacts
     reproduces the new task exactly."""
-    policy = SparseDiffusionPolicy(small_cfg)
-    base = run_stage(policy, "base", {"a": synthetic_demos(0, 5, 30)}, FAST)
-    obs, golden_a = golden_tensors(base.outputs.tasks[0].golden)
-    shared = {n: p.detach().clone() for n, p in policy.denoiser.named_parameters() if "obs_encoders" not in n}
-    cont = run_stage(
-        policy,
-        "continual",
-        {"b": synthetic_demos(1, 5, 30)},
-        FAST,
-        n_new_experts=2,
-        own_trunk=True,
+    policy, base, cont, (obs, golden_a), shared = base_then_continual(
+        small_cfg, n_new_experts=2, own_trunk=True
     )
     den = policy.denoiser
     enc = den.obs_encoders["b"]
