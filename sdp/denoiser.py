@@ -101,6 +101,11 @@ class TrunkParts:
     def attn(self, n: int) -> tuple[Attention, Attention]:
         return self.self_attn[n], self.cross_attn[n]
 
+    def parameters(self) -> list[Tensor]:
+        """Every tensor of these modules."""
+        mods = [*self.self_attn, *self.cross_attn, self.cond_encoder]
+        return [p for m in mods for p in m.parameters()] + [self.pos_emb, self.cond_pos_emb]
+
 
 class ObsEncoder(Linear):
     """A task's own input modules: a linear map Do -> d, plus (hidden > 0) a residual MLP, plus

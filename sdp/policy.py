@@ -234,12 +234,7 @@ class SparseDiffusionPolicy(nn.Module):
                 p.numel() for m in (self.denoiser.input_emb, self.denoiser.head) for p in m.parameters()
             )
         if enc.trunk is not None:  # and its own attention, cond_encoder and embeddings for the trunk's
-            shared_parts = self.denoiser.parts(None)
-            active -= sum(
-                p.numel() for m in (*shared_parts.self_attn, *shared_parts.cross_attn) for p in m.parameters()
-            )
-            active -= sum(p.numel() for p in shared_parts.cond_encoder.parameters())
-            active -= shared_parts.pos_emb.numel() + shared_parts.cond_pos_emb.numel()
+            active -= sum(p.numel() for p in self.denoiser.parts(None).parameters())
         for layer in self.moe_layers:
             active += layer.routers[task].weight.numel()
             bank = layer.banks[0]
