@@ -501,6 +501,24 @@ def _units() -> list[Unit]:
                     stage_opts={**t8},
                 )
             )
+    # Session 15: stack's default transfer (t8) was 0.03 under scratch (pooled n=100). Square closed
+    # its gap to FFT with its own copy of the attention and cond_encoder (session 14), which is 17% of
+    # the model: too much for a transfer. A rank-r update of the same maps (sdp/denoiser.py, TaskTrunk
+    # with rank > 0; 8,448 r numbers) fits the 2% ceiling at r = 2: t8 + the update, both seeds.
+    for rank in (2,):
+        for seed in (0, 1):
+            u.append(
+                Unit(
+                    f"stack/d0-t8-tr{rank}" + (f"-s{seed}" if seed else ""),
+                    "stack",
+                    "transfer",
+                    "can/chain-lr3",
+                    steps,
+                    f"t8 + a rank-{rank} trunk update from can/chain-lr3, transfer_lr 1e-2, seed {seed}",
+                    train={"transfer_lr": 1e-2, **({"seed": seed} if seed else {})},
+                    stage_opts={**t8, "trunk_rank": rank},
+                )
+            )
     # Transfer units that name no FFN adapters were measured before they existed (run_stage's
     # default was none): pinned to none, so that they reproduce now that transfer's default has them.
     # Likewise they trained at `lr` (transfer_lr did not exist): pinned to it.
@@ -508,6 +526,7 @@ def _units() -> list[Unit]:
         if unit.stage == "transfer":
             unit.stage_opts.setdefault("ffn_adapter", 0)
             unit.train.setdefault("transfer_lr", unit.train.get("lr", 1e-3))
+            unit.stage_opts.setdefault("trunk_rank", 0)  # likewise the low-rank trunk update
     return u
 
 

@@ -69,8 +69,10 @@ class TCDDenoiser(Denoiser):
         return []
 
     def add_obs_encoder(self, spec: TaskSpec) -> Linear:
-        if spec.own_trunk:  # its forward runs the shared modules: a copy would never train
-            raise ValueError(f"task {spec.name!r}: the TCD baseline has one shared trunk; own_trunk is SDP's")
+        if spec.own_trunk or spec.trunk_rank:  # its forward runs the shared modules: a copy would never train
+            raise ValueError(
+                f"task {spec.name!r}: the TCD baseline has one shared trunk; own_trunk and trunk_rank are SDP's"
+            )
         self.task_emb[spec.name] = nn.Parameter(torch.randn(1, 1, self.cfg.n_emb) * 0.02)
         return super().add_obs_encoder(spec)
 

@@ -171,6 +171,7 @@ class Client:
         new_experts: int | None = None,
         adapters: bool | None = None,
         own_trunk: bool = False,
+        trunk_rank: int | None = None,
     ) -> dict[str, Any]:
         """Queue a learning stage for `task`. `eval_every` (steps) records the stage's success curve,
         `eval_episodes` per point, each capped at `eval_max_steps` env steps, on
@@ -181,7 +182,9 @@ class Client:
         stage's defaults; True: a continual stage gets norm adapters and an obs MLP; False: a
         transfer stage gets none); `own_trunk` True gives a continual stage's task its own copy of
         the trunk's attention, condition encoder, embeddings and action projections
-        (sdp/denoiser.py, TaskTrunk). Returns {"job_id", "status", ...}; with a local file
+        (sdp/denoiser.py, TaskTrunk); `trunk_rank` r > 0 a continual or transfer stage's task a
+        rank-r update of them instead (None: the stage's default; 0: none). Returns {"job_id",
+        "status", ...}; with a local file
         the upload's answer is under "dataset"."""
         upload = None
         if _is_dataset_id(dataset):
@@ -210,6 +213,8 @@ class Client:
             body["adapters"] = adapters
         if own_trunk:
             body["own_trunk"] = True
+        if trunk_rank is not None:
+            body["trunk_rank"] = trunk_rank
         job = self._json("POST", f"/tasks/{_seg(task)}/learn", json=body)
         if upload is not None:
             job.setdefault("dataset", upload)

@@ -33,6 +33,7 @@ class TaskSpec:
     norm_adapters: bool = False  # own scale and shift after each of the trunk's LayerNorms (see denoiser.py)
     ffn_adapter: int = 0  # r > 0: an own always-on MLP d -> r -> d beside each layer's MoE (see denoiser.py)
     own_trunk: bool = False  # own copy of the trunk's attention, cond_encoder and embeddings (denoiser.py)
+    trunk_rank: int = 0  # r > 0: an own rank-r update of the trunk's attention and cond_encoder instead
     action_names: list[str] | None = None  # one name per action dimension (None: unnamed)
     cameras: list[str] = field(default_factory=list)  # camera keys (`agentview_image`), uint8 H x W x 3
     image_size: tuple[int, int] = (84, 84)  # (H, W) of every camera's frames
@@ -64,6 +65,10 @@ class TaskSpec:
             raise ValueError(f"vision_temperature must be positive, got {self.vision_temperature}")
         if self.ffn_adapter < 0:
             raise ValueError(f"ffn_adapter must be >= 0, got {self.ffn_adapter}")
+        if self.trunk_rank < 0:
+            raise ValueError(f"trunk_rank must be >= 0, got {self.trunk_rank}")
+        if self.trunk_rank > 0 and self.own_trunk:
+            raise ValueError("own_trunk (a full copy) and trunk_rank (a low-rank one) exclude each other")
         if self.action_names is not None:
             self.action_names = [str(n) for n in self.action_names]
             if len(self.action_names) != self.action_dim:

@@ -21,7 +21,7 @@ from sdp.config import ModelConfig, TaskSpec
 from sdp.kernels import ExpertTable
 from sdp.kernels.step import BlockWeights, DenoiseStep
 from sdp.moe import COUNTER, MoELayer, RoutingRecord
-from sdp.nn import Attention, Linear, Mish, SinusoidalPosEmb
+from sdp.nn import Attention, Linear, LowRankLinear, Mish, SinusoidalPosEmb, low_rank_tensors
 from sdp.vision import CameraEncoder, TaskVision
 
 if TYPE_CHECKING:
@@ -66,11 +66,31 @@ class TaskTrunk(nn.Module):
     experts: the MoE layers remain what tasks share and grow. On the default model (d = 128,
     4 layers) it is 661,760 numbers: 8 attention sublayers of 4 d^2 + 4 d, a cond_encoder of
     8 d^2 + 5 d, and (H + 1 + To) d of embeddings.
+
+    With `rank` r > 0 (`TaskSpec.trunk_rank`) it is a low-rank copy instead: every linear map of
+    those attention sublayers and of the cond_encoder is the shared one plus a rank-r update of the
+    task's own (sdp.nn.LowRankLinear, zero at start), and the position embeddings stay the shared
+    ones. That is (8 * 7 + 2 * 5) d r numbers, 8,448 r on the default model (16,896 at r = 2): small
+    enough for a transfer stage. At inference each map runs its merged weight, so the task computes
+    as much per token as a task on the shared trunk.
     """
 
-    def __init__(self, cfg: ModelConfig):
+    def __init__(self, cfg: ModelConfig, rank: int = 0, shared: Denoiser | None = None):
         super().__init__()
         d, L = cfg.n_emb, cfg.n_layer
+        self.rank = rank
+        self.pos_emb: nn.Parameter | None = None
+        self.cond_pos_emb: nn.Parameter | None = None
+        if rank > 0:
+            if shared is None:
+                raise ValueError("a low-rank trunk copy needs the shared trunk it updates")
+            self.self_attn = nn.ModuleList(Attention.low_rank(b.self_attn, rank) for b in shared.blocks)
+            self.cross_attn = nn.ModuleList(Attention.low_rank(b.cross_attn, rank) for b in shared.blocks)
+            enc = shared.cond_encoder
+            self.cond_encoder = nn.Sequential(
+                LowRankLinear(enc[0], rank), Mish(), LowRankLinear(enc[2], rank)
+            )
+            return
         self.self_attn = nn.ModuleList(Attention(d, cfg.n_head, cfg.p_drop) for _ in range(L))
         self.cross_attn = nn.ModuleList(Attention(d, cfg.n_head, cfg.p_drop) for _ in range(L))
         self.cond_encoder = nn.Sequential(Linear(d, 4 * d), Mish(), Linear(4 * d, d))
@@ -79,7 +99,13 @@ class TaskTrunk(nn.Module):
 
     @torch.no_grad()
     def copy_from(self, den: Denoiser) -> None:
-        """Set every tensor to the shared trunk's."""
+        """Set every tensor to the shared trunk's (a low-rank copy: its updates to zero)."""
+        if self.rank > 0:
+            for m in self.modules():
+                if isinstance(m, LowRankLinear):
+                    m.b.zero_()
+            return
+        assert self.pos_emb is not None and self.cond_pos_emb is not None
         for n, block in enumerate(den.blocks):
             self.self_attn[n].load_state_dict(block.self_attn.state_dict())
             self.cross_attn[n].load_state_dict(block.cross_attn.state_dict())
@@ -304,7 +330,7 @@ class Denoiser(nn.Module):
     def add_obs_encoder(self, spec: TaskSpec) -> ObsEncoder:
         n_norms = 3 * self.cfg.n_layer + 1 if spec.norm_adapters else 0
         other_dim = spec.action_dim != self.cfg.action_dim
-        own_action = spec.action_dim if other_dim or spec.own_trunk else 0
+        own_action = spec.action_dim if other_dim or spec.own_trunk or spec.trunk_rank > 0 else 0
         vision = TaskVision(spec, self.cfg) if spec.cameras else None
         enc = ObsEncoder(
             spec.obs_dim,
@@ -316,8 +342,8 @@ class Denoiser(nn.Module):
             n_adapters=self.cfg.n_layer if spec.ffn_adapter > 0 else 0,
             adapter_width=spec.ffn_adapter,
         )
-        if spec.own_trunk:
-            enc.trunk = TaskTrunk(self.cfg).to(self.pos_emb.device)
+        if spec.own_trunk or spec.trunk_rank > 0:
+            enc.trunk = TaskTrunk(self.cfg, spec.trunk_rank, self).to(self.pos_emb.device)
             enc.trunk.copy_from(self)
             if not other_dim and enc.action is not None:  # the trunk's own projections, copied too
                 enc.action.input.load_state_dict(self.input_emb.state_dict())
@@ -339,7 +365,11 @@ class Denoiser(nn.Module):
             sa, ca = [b.self_attn for b in self.blocks], [b.cross_attn for b in self.blocks]
             return TrunkParts(sa, ca, self.cond_encoder, self.pos_emb, self.cond_pos_emb)
         return TrunkParts(
-            list(own.self_attn), list(own.cross_attn), own.cond_encoder, own.pos_emb, own.cond_pos_emb
+            list(own.self_attn),
+            list(own.cross_attn),
+            own.cond_encoder,
+            self.pos_emb if own.pos_emb is None else own.pos_emb,
+            self.cond_pos_emb if own.cond_pos_emb is None else own.cond_pos_emb,
         )
 
     # -- inference: the memory once per chunk, then the steps ----------------------------------------
@@ -412,9 +442,9 @@ class Denoiser(nn.Module):
         a TaskTrunk), not on the request: kept at inference until one of the weights they come from
         changes."""
         parts = self.parts(task)
-        owner = task if parts.cond_encoder is not self.cond_encoder else None
-        params = [*parts.cond_encoder.parameters(), parts.cond_pos_emb]
-        params += [p for a in parts.cross_attn for p in a.kv.parameters()]
+        owner = None if task is None or self.obs_encoders[task].trunk is None else task
+        params = [*low_rank_tensors(parts.cond_encoder), parts.cond_pos_emb]
+        params += [p for a in parts.cross_attn for p in low_rank_tensors(a.kv)]
         key = ((owner, tuple(timesteps)), dtype, *((id(p), p._version, p.data_ptr()) for p in params))
         hit = self._time_kv.get(key[0])
         if hit is not None and hit[0] == key:
@@ -468,6 +498,7 @@ class Denoiser(nn.Module):
         plain = [p for b in self.blocks for m in (b.ln1, b.ln2, b.ln3) for p in (m.weight, m.bias)]
         plain += [self.ln_f.weight, self.ln_f.bias, parts.pos_emb] + ([] if norms is None else [norms])
         plain += [t for m in mods for t in (m.weight, m.bias) if t is not None]
+        plain += [t for m in mods for t in low_rank_tensors(m)]  # a low-rank map's factors and base
         plain += [b.moe.routers[cond.task].weight for b in self.blocks if isinstance(b.moe, MoELayer)]
         blocks = [
             BlockWeights(

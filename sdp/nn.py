@@ -90,6 +90,66 @@ class Linear(nn.Module):
         return f"in={self.in_features}, out={self.out_features}, bias={self.bias is not None}"
 
 
+class LowRankLinear(nn.Module):
+    """A task's low-rank update of a shared Linear: weight = base.weight + a @ b, bias = base.bias.
+
+    `base` is the shared trunk's module, referenced, not owned: it is not a submodule, so it is
+    neither saved nor trained nor counted with this module (`parameters()` yields `a` and `b`
+    only). `b` starts at zero, so a new update computes exactly what `base` computes until it
+    trains. Training (grad enabled) runs x @ W + b0 + (x @ a) @ b, so no gradient of the frozen
+    (K, N) weight is ever formed; inference runs the merged weight, computed once and kept until
+    `base`, `a` or `b` changes, through the same row-invariant paths as a plain Linear (and the
+    native kernels, which pack `weight` and `bias` as they pack a Linear's).
+    """
+
+    def __init__(self, base: Linear, rank: int):
+        super().__init__()
+        if rank <= 0:
+            raise ValueError(f"rank must be positive, got {rank}")
+        object.__setattr__(self, "base", base)  # a plain attribute: not a submodule (see above)
+        self.in_features, self.out_features, self.rank = base.in_features, base.out_features, rank
+        self.a = nn.Parameter(torch.empty(base.in_features, rank, device=base.weight.device))
+        self.b = nn.Parameter(torch.zeros(rank, base.out_features, device=base.weight.device))
+        nn.init.normal_(self.a, std=0.02)
+        self._merged: tuple[tuple, Tensor] | None = None
+
+    base: Linear
+
+    @property
+    def weight(self) -> Tensor:  # type: ignore[override]
+        """The merged (K, N) weight: differentiable in a and b when grad is enabled, else cached."""
+        if torch.is_grad_enabled():
+            return self.base.weight + self.a @ self.b
+        key = tuple((t._version, t.data_ptr(), t.dtype) for t in (self.base.weight, self.a, self.b))
+        if self._merged is None or self._merged[0] != key:
+            # a normal tensor even under inference_mode: caches downstream read its version
+            with torch.inference_mode(False), torch.no_grad():
+                self._merged = (key, self.base.weight + self.a @ self.b)
+        return self._merged[1]
+
+    @property
+    def bias(self) -> Tensor | None:  # type: ignore[override]
+        return self.base.bias
+
+    def forward(self, x: Tensor) -> Tensor:
+        if torch.is_grad_enabled():  # the frozen weight's product, plus the update's through rank r
+            return addmm_rows(x, self.base.weight, self.base.bias) + (x @ self.a) @ self.b
+        return addmm_rows(x, self.weight, self.bias)
+
+    def extra_repr(self) -> str:
+        return f"in={self.in_features}, out={self.out_features}, rank={self.rank}"
+
+
+def low_rank_tensors(module: nn.Module) -> list[Tensor]:
+    """Every tensor that `module`'s result depends on: its parameters, and the shared weights that
+    its LowRankLinear updates are added to (which `parameters()` does not yield)."""
+    out = list(module.parameters())
+    for m in module.modules():
+        if isinstance(m, LowRankLinear):
+            out += [m.base.weight] + ([] if m.base.bias is None else [m.base.bias])
+    return out
+
+
 def mish_rows(x: Tensor) -> Tensor:
     """mish(x) (..., N) with every element on torch's vector path, whatever the batch.
 
@@ -141,9 +201,19 @@ class Attention(nn.Module):
     def __init__(self, d: int, n_head: int, p_drop: float = 0.0):
         super().__init__()
         self.n_head, self.p_drop = n_head, p_drop
-        self.q = Linear(d, d)
-        self.kv = Linear(d, 2 * d)
-        self.out = Linear(d, d)
+        self.q: Linear | LowRankLinear = Linear(d, d)
+        self.kv: Linear | LowRankLinear = Linear(d, 2 * d)
+        self.out: Linear | LowRankLinear = Linear(d, d)
+
+    @classmethod
+    def low_rank(cls, shared: Attention, rank: int) -> Attention:
+        """An attention whose projections are rank-`rank` updates of `shared`'s (LowRankLinear):
+        it computes what `shared` computes until its updates train."""
+        att = cls.__new__(cls)
+        nn.Module.__init__(att)
+        att.n_head, att.p_drop = shared.n_head, shared.p_drop
+        att.q, att.kv, att.out = (LowRankLinear(m, rank) for m in (shared.q, shared.kv, shared.out))  # type: ignore[arg-type]
+        return att
 
     def attend(self, x: Tensor, kv: Tensor | None, bias: Tensor) -> Tensor:
         """Inference: x (B, T, d) attends to projected keys and values kv (B, S, 2d) (`self.kv` of the

@@ -35,6 +35,11 @@ TRANSFER_ENCODER_HIDDEN = 64
 TRANSFER_FFN_ADAPTER_DIVISOR = 4
 
 
+# Transfer's default rank of the task's own low-rank trunk update (sdp/denoiser.py, TaskTrunk with
+# rank > 0; 0: none, the shared trunk as it is). See docs/transfer_study.md, session 15.
+TRANSFER_TRUNK_RANK = 0
+
+
 def transfer_ffn_adapter(cfg: ModelConfig) -> int:
     """The FFN adapters' width r that a transfer stage gives its task by default."""
     return max(1, cfg.n_emb // TRANSFER_FFN_ADAPTER_DIVISOR)
@@ -171,6 +176,7 @@ def run_stage(
     vision_temperature: float | None = None,
     n_new_experts: int | None = None,
     own_trunk: bool = False,
+    trunk_rank: int | None = None,
 ) -> StageResult:
     """Add the task(s) in `demos` to `policy` for `stage`, train, compute usage, and package it all.
 
@@ -188,7 +194,10 @@ def run_stage(
     `ModelConfig.n_new_experts`; sdp.stages.add_task). `own_trunk` (continual stages only) gives the
     new task its own copy of the trunk's attention, cond_encoder, embeddings and action projections,
     started from the shared ones and trained with its experts (sdp/denoiser.py, TaskTrunk): what fft
-    moves, for the new task alone.
+    moves, for the new task alone. `trunk_rank` r > 0 (continual and transfer stages) gives it a
+    rank-r update of the shared attention and cond_encoder instead (sdp.nn.LowRankLinear, zero at
+    start; default: TRANSFER_TRUNK_RANK for transfer, none otherwise): 8,448 r numbers on the
+    default model.
 
     `on_checkpoint(step, policy)` runs with the EMA weights at every validation point, and with
     `checkpoint_every` > 0 also at step 0 and every that many steps (sdp.train.train).
@@ -201,6 +210,14 @@ def run_stage(
         raise ValueError(f"ffn_adapter must be >= 0, got {ffn_adapter}")
     if own_trunk and stage is not Stage.CONTINUAL:
         raise ValueError(f"own_trunk applies to continual stages, not to {stage.value}")
+    if trunk_rank is not None and trunk_rank < 0:
+        raise ValueError(f"trunk_rank must be >= 0, got {trunk_rank}")
+    if trunk_rank and stage not in (Stage.CONTINUAL, Stage.TRANSFER):
+        raise ValueError(f"trunk_rank applies to continual and transfer stages, not to {stage.value}")
+    if trunk_rank is None:
+        trunk_rank = TRANSFER_TRUNK_RANK if stage is Stage.TRANSFER else 0
+    if own_trunk and trunk_rank:
+        raise ValueError("own_trunk (a full copy) and trunk_rank (a low-rank one) exclude each other")
     if norm_adapters is None:
         norm_adapters = stage is Stage.TRANSFER
     specs, train_sets, val_sets, norms = [], {}, {}, {}
@@ -212,6 +229,7 @@ def run_stage(
             hidden = TRANSFER_ENCODER_HIDDEN if stage is Stage.TRANSFER else 0
             hidden = OWN_ACTION_ENCODER_HIDDEN if other_arm else hidden
         spec.encoder_hidden, spec.norm_adapters, spec.own_trunk = hidden, norm_adapters, own_trunk
+        spec.trunk_rank = trunk_rank
         default_ffn = transfer_ffn_adapter(policy.cfg) if stage is Stage.TRANSFER else 0
         spec.ffn_adapter = default_ffn if ffn_adapter is None else ffn_adapter
         if spec.cameras and vision_temperature is not None:

@@ -233,7 +233,9 @@ class SparseDiffusionPolicy(nn.Module):
             active -= sum(
                 p.numel() for m in (self.denoiser.input_emb, self.denoiser.head) for p in m.parameters()
             )
-        if enc.trunk is not None:  # and its own attention, cond_encoder and embeddings for the trunk's
+        if enc.trunk is not None and enc.trunk.rank > 0:  # its updates run merged into the shared maps
+            active -= sum(p.numel() for p in enc.trunk.parameters())
+        elif enc.trunk is not None:  # its own attention, cond_encoder and embeddings for the trunk's
             active -= sum(p.numel() for p in self.denoiser.parts(None).parameters())
         for layer in self.moe_layers:
             active += layer.routers[task].weight.numel()

@@ -19,6 +19,8 @@ transfer stage starts from the *source* task:
   (sdp/denoiser.py, ActionProjection), which train from their fresh initialisation: its action
   range stays its own. A source of the same other arm (both with own projections of one dimension)
   hands over its projections too;
+- a low-rank trunk update (`TaskSpec.trunk_rank`) is the source's when both have one of the same
+  rank; otherwise the new task's starts at zero, i.e. as the shared trunk that the source runs;
 - FFN adapters (sdp/denoiser.py, FFNAdapter) are the source's when both tasks have them at the same
   width r; otherwise the new task's start at zero output (nothing to copy), and a source with
   trained adapters is then matched only up to what its adapters add.
@@ -54,10 +56,12 @@ def pick_source(policy: SparseDiffusionPolicy, spec: TaskSpec) -> str | None:
 
     A task with its own trunk copy (`TaskSpec.own_trunk`) is never a source: its encoder, routers
     and action projections were trained against its own attention and cond_encoder, and a transfer
-    task runs the shared trunk, so a copy of them would not start as that task's policy."""
+    task runs the shared trunk, so a copy of them would not start as that task's policy. A task
+    with a low-rank trunk update (`TaskSpec.trunk_rank`) is a source only for a task of the same
+    rank, which starts from its update too."""
     best, best_dims = None, 0
     for name, other in policy.tasks.items():  # insertion order: later tasks win ties
-        if name == spec.name or other.own_trunk:
+        if name == spec.name or other.own_trunk or other.trunk_rank not in (0, spec.trunk_rank):
             continue
         dims = shared_dims(spec, other)
         if dims >= best_dims and dims > 0:
@@ -112,6 +116,8 @@ def warm_start_from(policy: SparseDiffusionPolicy, task: str, source: str) -> No
         and new_spec.ffn_adapter == src_spec.ffn_adapter
     ):
         enc.adapters.load_state_dict(src_enc.adapters.state_dict())
+    if enc.trunk is not None and src_enc.trunk is not None and new_spec.trunk_rank == src_spec.trunk_rank > 0:
+        enc.trunk.load_state_dict(src_enc.trunk.state_dict())
 
 
 def _warm_start_cameras(policy: SparseDiffusionPolicy, task: str, source: str) -> None:

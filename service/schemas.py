@@ -157,6 +157,18 @@ class LearnRequest(Request):
         "stage is continual.",
         examples=[False],
     )
+    trunk_rank: int | None = Field(
+        default=None,
+        ge=0,
+        le=64,
+        description="r > 0 gives a continual or transfer stage's task its own rank-r update of every attention "
+        "and condition-encoder map of the shared trunk (sdp/denoiser.py, TaskTrunk; 8,448 r numbers on the "
+        "default model), plus its own action projections, started at zero and trained with the task; at "
+        "inference it runs merged into the maps, so it costs no time. Older tasks keep the shared trunk and their "
+        "actions. null: the stage's default (transfer: sdp.pipeline.TRANSFER_TRUNK_RANK; continual: none); 0: "
+        "none. 422 for r > 0 on a base stage, or with own_trunk true (a full copy).",
+        examples=[2],
+    )
     evaluate_episodes: int | None = Field(
         default=None,
         ge=0,

@@ -113,7 +113,8 @@ def learn(
     standard low-dim set, or, for a dataset without it, every low-dim key it has. 404: unknown dataset.
     422: an `obs_keys` entry the dataset lacks (named), bad bounds, `eval_every` /
     `evaluate_episodes` for a task with no simulator, `new_experts` or `own_trunk` for a stage that
-    is not continual, or `adapters` for a base stage. 409: continual/transfer with no experts yet, or
+    is not continual, `adapters` or a positive `trunk_rank` for a base stage, or both `own_trunk` and
+    `trunk_rank`. 409: continual/transfer with no experts yet, or
     a stage for this task already queued or running. A dataset whose actions have another dimension
     than the registry's trunk makes a task with its own action projections."""
     if not TASK_NAME_RE.match(name):
@@ -153,6 +154,18 @@ def learn(
             f"own_trunk: a {mode} stage keeps the shared trunk; it applies to continual stages",
             "own_trunk",
         )
+    if body.trunk_rank and mode not in ("continual", "transfer"):
+        raise ApiError(
+            422,
+            f"trunk_rank: a {mode} stage trains the whole trunk; it applies to continual and transfer stages",
+            "trunk_rank",
+        )
+    if body.trunk_rank and body.own_trunk:
+        raise ApiError(
+            422,
+            "trunk_rank: own_trunk gives the task a full copy of the trunk; ask for one or the other",
+            "trunk_rank",
+        )
     # a dataset whose actions have another dimension than the trunk's is fine: the task gets its own
     # action projections (sdp/denoiser.py, ActionProjection)
     env = body.env or dataset.env_args.get("env_name") or None
@@ -175,6 +188,7 @@ def learn(
         "new_experts": body.new_experts,
         "adapters": body.adapters,
         "own_trunk": bool(body.own_trunk),
+        "trunk_rank": body.trunk_rank,
         "evaluate_episodes": body.evaluate_episodes,
         "eval_every": body.eval_every,
         "eval_episodes": body.eval_episodes,

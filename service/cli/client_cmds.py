@@ -130,6 +130,17 @@ def learn(
             "For a task far from the first one. Default: the shared, frozen trunk.",
         ),
     ] = False,
+    trunk_rank: Annotated[
+        int | None,
+        typer.Option(
+            "--trunk-rank",
+            min=0,
+            max=64,
+            help="A continual or transfer stage gives the task its own rank-R update of the trunk's attention "
+            "and condition encoder (8,448 R numbers on the default model; merged at inference, so no slower). "
+            "0: none. Default: the stage's own.",
+        ),
+    ] = None,
     no_wait: Annotated[
         bool, typer.Option("--no-wait", help="Queue the job, print its id, and return at once.")
     ] = False,
@@ -159,6 +170,7 @@ def learn(
             new_experts=new_experts,
             adapters=adapters,
             own_trunk=own_trunk,
+            trunk_rank=trunk_rank,
         )
         up = job.get("dataset")
         if isinstance(up, dict):

@@ -43,3 +43,6 @@ def test_tcd_refuses_an_own_trunk(small_cfg: ModelConfig) -> None:
     spec.own_trunk = True
     with pytest.raises(ValueError, match="own_trunk"):
         TCDPolicy(small_cfg).register_task(spec, norm)
+    spec.own_trunk, spec.trunk_rank = False, 2  # nor a low-rank update of it
+    with pytest.raises(ValueError, match="trunk_rank"):
+        TCDPolicy(small_cfg).register_task(spec, norm)

@@ -1,11 +1,12 @@
-"""sdp.nn's batch-invariant elementwise activation: a request's bits never depend on its batch."""
+"""sdp.nn: the batch-invariant elementwise activation (a request's bits never depend on its batch),
+and the low-rank update of a shared linear map."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 
-from sdp.nn import GRAIN, Mish, mish_rows
+from sdp.nn import GRAIN, Attention, Linear, LowRankLinear, Mish, low_rank_tensors, mish_rows
 
 
 @pytest.mark.parametrize(("B", "T", "N"), [(6, 10, 8), (5, 2, 12), (7, 10, 33), (130, 10, 32)])
@@ -28,3 +29,45 @@ def test_aligned_rows_take_torchs_own_call_and_training_runs_plain_mish() -> Non
     y = Mish()(x)
     y.sum().backward()
     assert torch.equal(y, torch.nn.functional.mish(x)) and x.grad is not None
+
+
+def test_a_low_rank_update_owns_only_its_factors_and_starts_as_its_base() -> None:
+    """LowRankLinear: `a` and `b` are its only parameters and state; with b = 0 it computes its
+    base's bits on the inference path and its base's values in training; the merged weight follows
+    in-place changes of the base and of the factors, also under inference_mode."""
+    torch.manual_seed(0)
+    base = Linear(12, 20)
+    lr = LowRankLinear(base, 3)
+    assert [n for n, _ in lr.named_parameters()] == ["a", "b"] and set(lr.state_dict()) == {"a", "b"}
+    assert {id(t) for t in low_rank_tensors(lr)} == {id(t) for t in (lr.a, lr.b, base.weight, base.bias)}
+    x = torch.randn(4, 5, 12)
+    with torch.no_grad():
+        assert torch.equal(lr(x), base(x))
+    y = lr(x)  # training: the base's product plus a zero update
+    assert torch.allclose(y, base(x), atol=1e-6)
+    y.square().sum().backward()
+    assert lr.b.grad is not None and lr.b.grad.abs().sum() > 0 and lr.a.grad is not None
+    with torch.no_grad():
+        lr.b.add_(0.1)
+        expect = x @ (base.weight + lr.a @ lr.b) + base.bias
+        assert torch.allclose(lr(x), expect, atol=1e-5)
+        base.weight.mul_(2)  # the shared map changes (a base or fft stage): the merged weight follows
+        expect = x @ (base.weight + lr.a @ lr.b) + base.bias
+        assert torch.allclose(lr(x), expect, atol=1e-5)
+    with torch.inference_mode():
+        w = lr.weight
+        assert not w.is_inference() and w._version == 0 and lr.weight is w  # cached, version readable
+    with pytest.raises(ValueError, match="rank must be positive"):
+        LowRankLinear(base, 0)
+
+
+def test_a_low_rank_attention_computes_its_shared_attention_until_it_trains() -> None:
+    torch.manual_seed(0)
+    shared = Attention(16, 2)
+    att = Attention.low_rank(shared, 2)
+    assert sum(p.numel() for p in att.parameters()) == 2 * ((16 + 16) + (16 + 32) + (16 + 16))
+    x, mem = torch.randn(3, 4, 16), torch.randn(3, 5, 16)
+    with torch.no_grad():
+        assert torch.equal(att(x, mem, None), shared(x, mem, None))
+        att.kv.b.add_(0.5)
+        assert not torch.allclose(att(x, mem, None), shared(x, mem, None))

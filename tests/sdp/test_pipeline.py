@@ -13,11 +13,12 @@ from sdp.artifacts import build_policy, golden_tensors, load
 from sdp.config import ModelConfig, TrainConfig
 from sdp.data.synthetic import synthetic_demos
 from sdp.data.types import DatasetError
+from sdp.nn import LowRankLinear
 from sdp.pipeline import CONTINUAL_ADAPTER_HIDDEN, adapter_options, run_stage, task_spec_for
 from sdp.policy import SparseDiffusionPolicy
 from sdp.stages import add_task
 from sdp.train import Cancelled
-from sdp.transfer import pick_source
+from sdp.transfer import pick_source, warm_start_from
 
 FAST = TrainConfig(steps=10, batch_size=16, warmup_steps=2, progress_every=5)
 
@@ -251,3 +252,91 @@ def test_a_continual_stage_with_its_own_trunk(
     for stage in ("transfer", "base"):
         with pytest.raises(ValueError, match="own_trunk applies to continual"):
             run_stage(policy, stage, {"c": synthetic_demos(2, 5, 30)}, FAST, own_trunk=True)
+
+
+def test_a_transfer_with_a_low_rank_trunk_update(
+    small_cfg: ModelConfig, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """`trunk_rank`: the transfer task gets a rank-r update of every attention and cond_encoder map
+    (and its own action projections), zero at start and trained; the shared trunk, the experts and
+    the older tasks stay bit-identical; the task computes as much per token as one without it; the
+    merged weights follow the factors on the native and the Python path; a policy rebuilt from the
+    artifacts reproduces it; a later transfer of the same rank starts from it, one of another rank
+    does not."""
+    policy, base, cont, (obs_a, golden_a), _ = base_then_continual(small_cfg)
+    golden_b = golden_tensors(cont.outputs.tasks[0].golden)
+    shared = {n: p.detach().clone() for n, p in policy.named_parameters() if ".c." not in n}
+    tr = run_stage(policy, "transfer", {"c": synthetic_demos(2, 5, 30)}, FAST, trunk_rank=2)
+    den, rank = policy.denoiser, 2
+    enc = den.obs_encoders["c"]
+    assert policy.tasks["c"].trunk_rank == rank and enc.trunk is not None and enc.trunk.rank == rank
+    lows = [m for m in enc.trunk.modules() if isinstance(m, LowRankLinear)]
+    assert len(lows) == 6 * small_cfg.n_layer + 2
+    assert all(m.b.abs().sum() > 0 for m in lows)  # every update trained
+    expected = sum((m.in_features + m.out_features) * rank for m in lows)
+    assert sum(p.numel() for p in enc.trunk.parameters()) == expected
+    trainable = {n for n, p in policy.named_parameters() if p.requires_grad}
+    assert trainable == {
+        n
+        for n, _ in policy.named_parameters()
+        if n.startswith("denoiser.obs_encoders.c.") or n.endswith("routers.c.weight")
+    }
+    assert {n for n in trainable if ".trunk." in n} == {
+        f"denoiser.obs_encoders.c.trunk.{n}" for n, _ in enc.trunk.named_parameters()
+    }
+    for n, p in policy.named_parameters():  # shared trunk, experts, other tasks: bit-identical
+        if n in shared:
+            assert torch.equal(p, shared[n]), n
+    assert tr.outputs.trunk.sha256 == base.outputs.trunk.sha256 and tr.outputs.experts == []
+    g = lambda: torch.Generator().manual_seed(1234)  # noqa: E731
+    assert torch.equal(policy.predict_action(obs_a, "a", generator=g()), golden_a)
+    assert torch.equal(policy.predict_action(golden_b[0], "b", generator=g()), golden_b[1])
+    # active per token: what a task on the shared trunk runs (the updates are merged at inference)
+    counts = policy.param_counts("c")
+    plain = policy.param_counts("b")
+    own = (
+        sum(p.numel() for p in enc.parameters()) - expected - sum(p.numel() for p in enc.action.parameters())
+    )
+    own_b = sum(p.numel() for p in den.obs_encoders["b"].parameters())
+    router_diff = sum(
+        m.routers["c"].weight.numel() - m.routers["b"].weight.numel() for m in policy.moe_layers
+    )
+    assert counts["active"] == plain["active"] - own_b + own + router_diff
+    assert counts["trainable"] == sum(p.numel() for p in enc.parameters()) + sum(
+        m.routers["c"].weight.numel() for m in policy.moe_layers
+    )
+    # golden (native path) = rebuilt from artifacts; the Python path agrees
+    obs_c, golden_c = golden_tensors(tr.outputs.tasks[0].golden)
+    assert torch.equal(policy.predict_action(obs_c, "c", generator=g()), golden_c)
+    experts = base.outputs.experts + cont.outputs.experts
+    alone = build_policy(small_cfg, base.outputs.trunk, experts, [tr.outputs.tasks[0].artifacts])
+    assert alone.tasks["c"].trunk_rank == rank
+    assert torch.equal(alone.predict_action(obs_c, "c", generator=g()), golden_c)
+    for native in (True, False):  # the merged weights follow the factors, on both paths
+        if not native:
+            monkeypatch.setattr(kernels, "ENABLED", set())
+        assert torch.allclose(policy.predict_action(obs_c, "c", generator=g()), golden_c, atol=1e-5)
+        for m in (enc.trunk.self_attn[0].q, enc.trunk.cross_attn[-1].kv, enc.trunk.cond_encoder[2]):
+            keep = m.b.detach().clone()
+            with torch.no_grad():
+                m.b.add_(torch.randn(m.b.shape, generator=g()) * 2.0)
+            assert not torch.allclose(policy.predict_action(obs_c, "c", generator=g()), golden_c, atol=1e-3)
+            with torch.no_grad():
+                m.b.copy_(keep)
+        assert torch.allclose(policy.predict_action(obs_c, "c", generator=g()), golden_c, atol=1e-5)
+        monkeypatch.undo()
+    # sources: a transfer of the same rank starts from c (its update too), others skip it
+    d_spec = replace(policy.tasks["c"], name="d")
+    assert pick_source(policy, d_spec) == "c"
+    assert pick_source(policy, replace(d_spec, trunk_rank=0)) == "b"
+    assert pick_source(policy, replace(d_spec, trunk_rank=3)) == "b"
+    with pytest.raises(ValueError, match="trunk_rank applies to continual and transfer"):
+        run_stage(policy, "fft", {"d": synthetic_demos(3, 5, 30)}, FAST, trunk_rank=2)
+    with pytest.raises(ValueError, match="exclude each other"):
+        run_stage(policy, "continual", {"d": synthetic_demos(3, 5, 30)}, FAST, trunk_rank=2, own_trunk=True)
+    add_task(policy, d_spec, "transfer", {"d": policy.normalizers["c"]})
+    warm_start_from(policy, "d", "c")
+    enc_d = den.obs_encoders["d"]
+    assert enc_d.trunk is not None and enc_d.trunk.state_dict().keys() == enc.trunk.state_dict().keys()
+    assert all(torch.equal(enc_d.trunk.state_dict()[k], v) for k, v in enc.trunk.state_dict().items())
+    assert policy.param_counts("d")["trainable"] == counts["trainable"]

@@ -177,8 +177,22 @@ def test_learn_on_a_populated_registry(populated: Registry, client: TestClient, 
     )  # continual
     assert r.status_code == 202 and r.json()["params"]["mode"] == "continual"
     assert r.json()["params"]["new_experts"] == 8 and r.json()["params"]["adapters"] is True
-    assert r.json()["params"]["own_trunk"] is True
-    assert [m["task"] for m in broker_messages(settings)] == ["sdp.learn", "sdp.learn"]
+    assert r.json()["params"]["own_trunk"] is True and r.json()["params"]["trunk_rank"] is None
+    r = client.post(
+        "/tasks/d/learn", json={"dataset": sha, "mode": "transfer", "trunk_rank": 2, "own_trunk": True}
+    )
+    assert r.status_code == 422 and r.json()["field"] in ("own_trunk", "trunk_rank")
+    r = client.post(
+        "/tasks/d/learn", json={"dataset": sha, "mode": "continual", "trunk_rank": 2, "own_trunk": True}
+    )
+    assert (
+        r.status_code == 422
+        and r.json()["field"] == "trunk_rank"
+        and "one or the other" in r.json()["detail"]
+    )
+    r = client.post("/tasks/e/learn", json={"dataset": sha, "mode": "transfer", "trunk_rank": 2})
+    assert r.status_code == 202 and r.json()["params"]["trunk_rank"] == 2
+    assert [m["task"] for m in broker_messages(settings)] == ["sdp.learn", "sdp.learn", "sdp.learn"]
 
 
 LEARN_ERRORS = [
@@ -196,6 +210,9 @@ LEARN_ERRORS = [
     ({"dataset": "SHA", "adapters": "maybe"}, 422, "adapters"),
     ({"dataset": "SHA", "own_trunk": True}, 422, "own_trunk"),  # a base stage
     ({"dataset": "SHA", "own_trunk": "maybe"}, 422, "own_trunk"),
+    ({"dataset": "SHA", "trunk_rank": 2}, 422, "trunk_rank"),  # a base stage
+    ({"dataset": "SHA", "trunk_rank": -1}, 422, "trunk_rank"),
+    ({"dataset": "SHA", "trunk_rank": 65}, 422, "trunk_rank"),
     ({"dataset": "SHA", "stpes": 10}, 422, "stpes"),
     ({}, 422, "dataset"),
 ]

@@ -161,13 +161,19 @@ def test_a_job_delivered_twice_registers_once(stack: Stack, base: object) -> Non
 
 @pytest.mark.slow
 def test_evaluate_job_rolls_out_in_robosuite(stack: Stack, base: object) -> None:
-    """A task trained on Lift-shaped demos (router-only transfer) is rolled out in robosuite by an
-    evaluate job, in two rollout processes. (That a learn job queues the evaluation it asks for is
-    checked in test_runtime.py.)"""
+    """A task trained on Lift-shaped demos (router-only transfer, with a rank-2 update of the trunk's
+    attention and cond_encoder of its own: `trunk_rank`) is rolled out in robosuite by an evaluate
+    job, in two rollout processes. (That a learn job queues the evaluation it asks for is checked in
+    test_runtime.py.)"""
     reg = stack.registry
-    job_id = stack.learn("lift", lift_like_dataset(), mode="transfer", steps=10)
+    job_id = stack.learn("lift", lift_like_dataset(), mode="transfer", steps=10, trunk_rank=2)
     job = stack.wait(job_id)
     assert job.status == "succeeded", job.error
+    assert job.result["golden_check"]["ok"]
+    policy = reg.task_policy("lift")[0]
+    trunk = policy.denoiser.obs_encoders["lift"].trunk
+    assert policy.tasks["lift"].trunk_rank == 2 and trunk is not None and trunk.rank == 2
+    assert trunk.cross_attn[0].kv.b.abs().sum() > 0  # trained by the worker
     eval_id = stack.submit("evaluate", "lift", {"version": 1, "episodes": 2, "max_steps": 24, "seed": 1})
     done = stack.wait(eval_id, timeout=300)
     assert done.status == "succeeded", done.error
