@@ -29,7 +29,15 @@ from sdp.machine import cpu_model  # noqa: E402
 from sdp.pipeline import run_stage  # noqa: E402
 from sdp.policy import SparseDiffusionPolicy  # noqa: E402
 
-KINDS = ("base", "continual", "transfer")
+# row name -> (stage, run_stage keywords): transfer as `mode=transfer` runs it, and with its low-rank
+# trunk update (TaskSpec.trunk_rank) off and on, to give that update's cost on its own
+KINDS: dict[str, tuple[str, dict[str, int]]] = {
+    "base": ("base", {}),
+    "continual": ("continual", {}),
+    "transfer": ("transfer", {}),
+    "transfer, trunk_rank 0": ("transfer", {"trunk_rank": 0}),
+    "transfer, trunk_rank 2": ("transfer", {"trunk_rank": 2}),
+}
 
 
 def library(batch: int) -> SparseDiffusionPolicy:
@@ -43,9 +51,10 @@ def library(batch: int) -> SparseDiffusionPolicy:
 
 def one(lib: SparseDiffusionPolicy, kind: str, steps: int, batch: int) -> tuple[float, dict[str, int]]:
     """(seconds per step, the stage's parameter counts) of `kind` for the task "new"."""
-    pol = SparseDiffusionPolicy(ModelConfig()) if kind == "base" else copy.deepcopy(lib)
+    stage, opts = KINDS[kind]
+    pol = SparseDiffusionPolicy(ModelConfig()) if stage == "base" else copy.deepcopy(lib)
     cfg = TrainConfig(steps=steps, batch_size=batch, val_fraction=0.0, val_every=0, warmup_steps=1)
-    res = run_stage(pol, kind, {"new": synthetic_demos(2, 40, 60)}, cfg)
+    res = run_stage(pol, stage, {"new": synthetic_demos(2, 40, 60)}, cfg, **opts)  # type: ignore[arg-type]
     return batch / res.train.samples_per_s, pol.param_counts("new")
 
 
@@ -86,6 +95,10 @@ def main() -> None:
         )
     ratio = statistics.median(times["transfer"]) / base
     print(f"\ntransfer step ÷ base step: {ratio:.2f} (goal <= 0.7)")
+    update = statistics.median(times["transfer, trunk_rank 2"]) / statistics.median(
+        times["transfer, trunk_rank 0"]
+    )
+    print(f"transfer with a rank-2 trunk update ÷ without: {update:.2f}")
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "stage_steps.json").write_text(
         json.dumps(
@@ -99,6 +112,7 @@ def main() -> None:
                 "steps": args.steps,
                 "rows": rows,
                 "transfer_over_base": ratio,
+                "trunk_rank2_over_rank0": update,
                 "goal": "transfer_over_base <= 0.7",
             },
             indent=2,
