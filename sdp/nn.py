@@ -96,10 +96,13 @@ class LowRankLinear(nn.Module):
     `base` is the shared trunk's module, referenced, not owned: it is not a submodule, so it is
     neither saved nor trained nor counted with this module (`parameters()` yields `a` and `b`
     only). `b` starts at zero, so a new update computes exactly what `base` computes until it
-    trains. Training (grad enabled) runs x @ W + b0 + (x @ a) @ b, so no gradient of the frozen
-    (K, N) weight is ever formed; inference runs the merged weight, computed once and kept until
-    `base`, `a` or `b` changes, through the same row-invariant paths as a plain Linear (and the
-    native kernels, which pack `weight` and `bias` as they pack a Linear's).
+    trains. Both paths run the merged weight W + a @ b like a plain Linear's weight: in training it
+    is formed at every call, differentiable in a and b (the (K, N) gradient of the merged weight then
+    gives theirs); at inference it is computed once and kept until `base`, `a` or `b` changes, and
+    goes through the same row-invariant paths (and native kernels, which pack `weight` and `bias`
+    as they pack a Linear's). Training through the rank-r products instead, x @ W + (x @ a) @ b,
+    skips that weight gradient but costs more on CPU: for a 2560 x 128 x 128 map at r = 2, forward
+    and backward on one thread, 4.8 ms against 3.4 ms merged (the frozen map alone: 2.4 ms).
     """
 
     def __init__(self, base: Linear, rank: int):
@@ -132,8 +135,6 @@ class LowRankLinear(nn.Module):
         return self.base.bias
 
     def forward(self, x: Tensor) -> Tensor:
-        if torch.is_grad_enabled():  # the frozen weight's product, plus the update's through rank r
-            return addmm_rows(x, self.base.weight, self.base.bias) + (x @ self.a) @ self.b
         return addmm_rows(x, self.weight, self.bias)
 
     def extra_repr(self) -> str:
