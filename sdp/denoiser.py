@@ -498,7 +498,9 @@ class Denoiser(nn.Module):
         plain = [p for b in self.blocks for m in (b.ln1, b.ln2, b.ln3) for p in (m.weight, m.bias)]
         plain += [self.ln_f.weight, self.ln_f.bias, parts.pos_emb] + ([] if norms is None else [norms])
         plain += [t for m in mods for t in (m.weight, m.bias) if t is not None]
-        plain += [t for m in mods for t in low_rank_tensors(m)]  # a low-rank map's factors and base
+        plain += [
+            t for m in mods if isinstance(m, LowRankLinear) for t in low_rank_tensors(m)
+        ]  # factors, base
         plain += [b.moe.routers[cond.task].weight for b in self.blocks if isinstance(b.moe, MoELayer)]
         blocks = [
             BlockWeights(

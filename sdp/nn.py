@@ -120,15 +120,24 @@ class LowRankLinear(nn.Module):
 
     @property
     def weight(self) -> Tensor:  # type: ignore[override]
-        """The merged (K, N) weight: differentiable in a and b when grad is enabled, else cached."""
+        """The merged (K, N) weight (`_merge`): differentiable in a and b when grad is enabled, else
+        cached."""
         if torch.is_grad_enabled():
-            return self.base.weight + self.a @ self.b
+            return self._merge()
         key = tuple((t._version, t.data_ptr(), t.dtype) for t in (self.base.weight, self.a, self.b))
         if self._merged is None or self._merged[0] != key:
             # a normal tensor even under inference_mode: caches downstream read its version
             with torch.inference_mode(False), torch.no_grad():
-                self._merged = (key, self.base.weight + self.a @ self.b)
+                self._merged = (key, self._merge())
         return self._merged[1]
+
+    def _merge(self) -> Tensor:
+        """W + a @ b as r elementwise multiply-adds in a fixed order, not a BLAS product: the served
+        weight's bits then do not depend on which GEMM kernel a host's BLAS picks."""
+        w = self.base.weight
+        for k in range(self.rank):
+            w = torch.addcmul(w, self.a[:, k : k + 1], self.b[k : k + 1, :])
+        return w
 
     @property
     def bias(self) -> Tensor | None:  # type: ignore[override]

@@ -163,8 +163,9 @@ class LearnRequest(Request):
         le=64,
         description="r > 0 gives a continual or transfer stage's task its own rank-r update of every attention "
         "and condition-encoder map of the shared trunk (sdp/denoiser.py, TaskTrunk; 8,448 r numbers on the "
-        "default model), plus its own action projections, started at zero and trained with the task; at "
-        "inference it runs merged into the maps, so it costs no time. Older tasks keep the shared trunk and their "
+        "default model; the update starts at zero), plus its own action projections (copies of the trunk's, "
+        "1,927 numbers), trained with the task; at inference the update runs merged into the maps, so it costs "
+        "no time. Older tasks keep the shared trunk and their "
         "actions. null: the stage's default (transfer: sdp.pipeline.TRANSFER_TRUNK_RANK; continual: none); 0: "
         "none. 422 for r > 0 on a base stage, or with own_trunk true (a full copy).",
         examples=[2],

@@ -27,10 +27,13 @@ PAIRS = [
     ("stack", "stack/sq-t8-lr1e2-s1", "stack/scratch-lr3-s1"),
     ("stack", "stack/mt-t8-lr1e2", "stack/scratch-lr3"),  # session 13: the multitask base mt-lr3
     ("stack", "stack/mt-t8-lr1e2-s1", "stack/scratch-lr3-s1"),
+    ("stack", "stack/d0-t8-tr2", "stack/scratch-lr3"),  # session 15: + a rank-2 trunk update
+    ("stack", "stack/d0-t8-tr2-s1", "stack/scratch-lr3-s1"),
     ("bread", "bread/dlib-t8-2k", "bread/scratch-2k"),
     ("bread", "bread/d0-t8", "bread/scratch-lr3"),
     ("bread", "bread/d0-t8-lr1e2", "bread/scratch-lr3"),
     ("bread", "bread/d0-t8-2k", "bread/scratch-lr3-2k"),
+    ("bread", "bread/d0-t8-tr2", "bread/scratch-lr3"),
 ]
 
 
@@ -52,6 +55,12 @@ POOLED = [
         "stack",
         1000,
         ["stack/mt-t8-lr1e2", "stack/mt-t8-lr1e2-s1"],
+        ["stack/scratch-lr3", "stack/scratch-lr3-s1"],
+    ),
+    (
+        "stack",
+        1000,
+        ["stack/d0-t8-tr2", "stack/d0-t8-tr2-s1"],
         ["stack/scratch-lr3", "stack/scratch-lr3-s1"],
     ),
 ]
