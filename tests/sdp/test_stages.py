@@ -111,8 +111,8 @@ def test_a_transfer_with_ffn_adapters_trains_its_routers_and_obs_encoder_only(sm
     assert adapters == small_cfg.n_layer * (2 * d * r + r + d)
 
 
-@pytest.mark.parametrize("ffn_adapter", [0, 32])
-def test_transfer_trains_under_two_percent_on_the_default_config(ffn_adapter: int) -> None:
+@pytest.mark.parametrize(("ffn_adapter", "trunk_rank"), [(0, 0), (32, 0), (32, 2)])
+def test_transfer_trains_under_two_percent_on_the_default_config(ffn_adapter: int, trunk_rank: int) -> None:
     cfg = ModelConfig()
     policy = SparseDiffusionPolicy(cfg)
     obs_dims = {"object": 10, "robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2}  # lift
@@ -125,6 +125,7 @@ def test_transfer_trains_under_two_percent_on_the_default_config(ffn_adapter: in
             norm_adapters=transfer,
             encoder_hidden=TRANSFER_ENCODER_HIDDEN if transfer else 0,
             ffn_adapter=ffn_adapter if transfer else 0,
+            trunk_rank=trunk_rank if transfer else 0,
         )
         add_task(policy, spec, stage, {name: Normalizer(spec.obs_dim, spec.action_dim)})
     counts = policy.param_counts("stack")
@@ -133,8 +134,13 @@ def test_transfer_trains_under_two_percent_on_the_default_config(ffn_adapter: in
     assert share <= 0.02  # the ceiling; sdp/pipeline.py says why it is above the 0.5% aim
     routers, encoder, mlp, norms = 4 * 128 * 12, (32 + 1) * 128, (32 + 1) * 64 + (64 + 1) * 128, 13 * 2 * 128
     adapters = 4 * (2 * 128 * ffn_adapter + ffn_adapter + 128) if ffn_adapter else 0  # 33,408 at r = 32
-    assert counts["trainable"] == routers + encoder + mlp + norms + adapters
-    assert counts["trainable"] == {0: 24_128, 32: 57_536}[ffn_adapter]  # the numbers sdp/stages.py quotes
+    # a rank-r trunk update: (in + out) r for each of 4 x (q, kv, out) x 2 attention maps and the
+    # cond_encoder's two, 8,448 r; with it, the task's own action projections (7 -> 128, 128 -> 7)
+    trunk = (4 * 2 * (256 + 384 + 256) + 2 * 640) * trunk_rank
+    action = (7 * 128 + 128 + 128 * 7 + 7) if trunk_rank else 0
+    assert counts["trainable"] == routers + encoder + mlp + norms + adapters + trunk + action
+    # the numbers sdp/stages.py quotes
+    assert counts["trainable"] == {(0, 0): 24_128, (32, 0): 57_536, (32, 2): 76_359}[ffn_adapter, trunk_rank]
     assert counts["active"] < counts["total"]
 
 
