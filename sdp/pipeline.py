@@ -36,8 +36,11 @@ TRANSFER_FFN_ADAPTER_DIVISOR = 4
 
 
 # Transfer's default rank of the task's own low-rank trunk update (sdp/denoiser.py, TaskTrunk with
-# rank > 0; 0: none, the shared trunk as it is). See docs/transfer_study.md, session 15.
-TRANSFER_TRUNK_RANK = 0
+# rank > 0; 0: none, the shared trunk as it is). docs/transfer_study.md, session 15, from the default
+# lift -> can chain at 1000 steps, n=50 a seed: stack went from 0.84 and 0.86 (seeds 0, 1) without it
+# to 0.98 and 0.90 with it (from scratch: 0.90, 0.86; pooled 0.94 against 0.88), for 18,823 more
+# trainable numbers: 76,359 of 3.92M (1.95%), inside the 2% ceiling.
+TRANSFER_TRUNK_RANK = 2
 
 
 def transfer_ffn_adapter(cfg: ModelConfig) -> int:
@@ -56,8 +59,8 @@ def adapter_options(stage: Stage | str, adapters: bool | None) -> dict[str, Any]
     """run_stage keywords for a stage's own adapters: None keeps the stage's defaults (transfer:
     norm adapters, obs MLP and FFN adapters; continual: none). True gives a continual stage norm
     adapters and an obs MLP of CONTINUAL_ADAPTER_HIDDEN (transfer has them already). False gives a
-    transfer stage none: routers and a linear obs encoder only, the paper's router-only transfer.
-    Base and fft stages train everything and take no adapters."""
+    transfer stage none (and no trunk update): routers and a linear obs encoder only, the paper's
+    router-only transfer. Base and fft stages train everything and take no adapters."""
     if adapters is None:
         return {}
     stage = Stage(stage)
@@ -65,7 +68,9 @@ def adapter_options(stage: Stage | str, adapters: bool | None) -> dict[str, Any]
         raise ValueError(f"adapters: a {stage.value} stage trains every parameter; it takes no adapters")
     if stage is Stage.CONTINUAL:
         return {"norm_adapters": True, "encoder_hidden": CONTINUAL_ADAPTER_HIDDEN} if adapters else {}
-    return {} if adapters else {"norm_adapters": False, "encoder_hidden": 0, "ffn_adapter": 0}
+    return (
+        {} if adapters else {"norm_adapters": False, "encoder_hidden": 0, "ffn_adapter": 0, "trunk_rank": 0}
+    )
 
 
 # A continual stage for a task of another embodiment (its action dim is not the trunk's: it has its

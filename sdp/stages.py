@@ -4,7 +4,7 @@
 |-----------|----------------------------------------------------------|-----------------------------------------|
 | base      | everything (one task, or several at once: multitask)     | -                                       |
 | continual | k new experts per layer, the task's router + obs encoder | trunk, existing experts, other routers  |
-| transfer  | the task's router + obs encoder                          | trunk and every expert                  |
+| transfer  | the task's router + obs encoder (+ its trunk update)     | trunk and every expert                  |
 | fft       | everything (baseline: fine-tune all on the new task)     | -                                       |
 
 k is `ModelConfig.n_new_experts` (4 on the default model), or a stage's own `n_new_experts` (the
@@ -28,9 +28,12 @@ Transfer, as `sdp.pipeline.run_stage` runs it (the service's `mode=transfer`):
   map Do -> d plus a residual MLP Do -> 64 -> d, `encoder_hidden`), its norm adapters (a scale
   and a shift per channel after each of the trunk's 3 n_layer + 1 LayerNorms) and its FFN
   adapters (an always-on MLP d -> 32 -> d of its own beside each layer's MoE, `ffn_adapter`:
-  sdp/denoiser.py, FFNAdapter; 2 d r + r + d per layer), nothing else: 57,536 of 3.90M
-  parameters (1.47%) for stack on the default model, 33,408 of them the FFN adapters
-  (docs/transfer_study.md measured each part: the adapters took stack from 0.10 to 0.48);
+  sdp/denoiser.py, FFNAdapter; 2 d r + r + d per layer), and a rank-2 update of every linear map
+  of the trunk's attention sublayers and cond_encoder with the task's own action projections
+  (`trunk_rank`, sdp/denoiser.py TaskTrunk, sdp/nn.py LowRankLinear: 8,448 r + 1,927 numbers),
+  nothing else: 76,359 of 3.92M parameters (1.95%) for stack on the default model, 33,408 of them
+  the FFN adapters and 18,823 the trunk update (docs/transfer_study.md measured each part: the
+  adapters took stack from 0.10 to 0.48, the trunk update from 0.85 to 0.94 pooled over two seeds);
 - trains at `TrainConfig.transfer_lr` (1e-2; other stages `lr`, 3e-3): from the default lift -> can
   chain at 1000 steps, stack 0.76 at 3e-3 and 0.84 at 1e-2 (from scratch at 3e-3: 0.90), bread 0.76
   and 0.82 (from scratch: 0.60);

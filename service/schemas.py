@@ -141,9 +141,10 @@ class LearnRequest(Request):
     adapters: bool | None = Field(
         default=None,
         description="The task's own adapters: null keeps the stage's defaults (transfer: norm adapters, an obs "
-        "MLP and FFN adapters; continual: none). true gives a continual stage norm adapters (its own scale and "
+        "MLP, FFN adapters and a rank-2 trunk update; continual: none). true gives a continual stage norm adapters (its own scale and "
         "shift after each trunk LayerNorm) and a residual MLP (Do -> 256 -> d) in its obs encoder; false gives a "
-        "transfer stage none (routers and a linear obs encoder: the paper's router-only transfer). Older tasks "
+        "transfer stage none, and no trunk update unless trunk_rank asks for one (routers and a linear obs "
+        "encoder: the paper's router-only transfer). Older tasks "
         "keep their actions either way. 422 for a base stage.",
         examples=[True],
     )
@@ -166,7 +167,7 @@ class LearnRequest(Request):
         "default model; the update starts at zero), plus its own action projections (copies of the trunk's, "
         "1,927 numbers), trained with the task; at inference the update runs merged into the maps, so it costs "
         "no time. Older tasks keep the shared trunk and their "
-        "actions. null: the stage's default (transfer: sdp.pipeline.TRANSFER_TRUNK_RANK; continual: none); 0: "
+        "actions. null: the stage's default (transfer: 2, sdp.pipeline.TRANSFER_TRUNK_RANK; continual: none; transfer with adapters false: none); 0: "
         "none. 422 for r > 0 on a base stage, or with own_trunk true (a full copy).",
         examples=[2],
     )

@@ -129,6 +129,15 @@ def train_config(rt: Runtime, steps: int | None) -> TrainConfig:
     return TrainConfig(**fields)
 
 
+def stage_options(mode: str, p: dict[str, Any]) -> dict[str, Any]:
+    """run_stage keywords from the learn body's `adapters` and `trunk_rank` (an explicit rank wins
+    over `adapters: false`, which otherwise means no trunk update either)."""
+    opts = adapter_options(mode, p.get("adapters"))
+    if p.get("trunk_rank") is not None and mode in ("continual", "transfer"):
+        opts["trunk_rank"] = int(p["trunk_rank"])
+    return opts
+
+
 def learn(rt: Runtime, job: JobInfo, monitor: Monitor, send: Send) -> dict[str, Any]:
     reg, p, task = rt.registry, job.params, job.task
     done = rt.retry(lambda: reg.stage_of_job(job.id), "reading the job's stage")
@@ -171,8 +180,7 @@ def learn(rt: Runtime, job: JobInfo, monitor: Monitor, send: Send) -> dict[str, 
         new_expert_ids=ids or None,
         n_new_experts=own_bank,
         own_trunk=bool(p.get("own_trunk")) and lib.mode == "continual",
-        trunk_rank=p.get("trunk_rank") if lib.mode in ("continual", "transfer") else None,
-        **adapter_options(lib.mode, p.get("adapters")),
+        **stage_options(lib.mode, p),
         progress=monitor.train_progress,
         should_cancel=monitor.should_cancel,
         on_checkpoint=curve.hook if curve else None,

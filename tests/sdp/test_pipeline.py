@@ -58,9 +58,10 @@ def test_three_stages_make_complete_outputs(small_cfg: ModelConfig) -> None:
     tr = run_stage(policy, "transfer", {"c": synthetic_demos(2, 5, 30)}, FAST)
     assert (
         tr.outputs.experts == []
-        # a tiny model's trunk is small beside the task's own parts: 5.6% here; the default model's
-        # 1.47% (under the 2% ceiling) is tests/sdp/test_stages.py's
-        and tr.outputs.tasks[0].params["trainable"] < 0.08 * tr.outputs.tasks[0].params["total"]
+        # a tiny model's trunk is small beside the task's own parts: 8.0% here (5.6% without its
+        # rank-2 trunk update); the default model's 1.95% (under the 2% ceiling) is
+        # tests/sdp/test_stages.py's
+        and tr.outputs.tasks[0].params["trainable"] < 0.085 * tr.outputs.tasks[0].params["total"]
     )
 
     # a policy assembled from the outputs reproduces each task's golden actions exactly
@@ -132,6 +133,7 @@ def test_adapter_options_per_stage() -> None:
         "norm_adapters": False,
         "encoder_hidden": 0,
         "ffn_adapter": 0,
+        "trunk_rank": 0,
     }
     for stage in ("base", "fft"):
         with pytest.raises(ValueError, match="takes no adapters"):
@@ -145,7 +147,7 @@ def test_a_transfer_without_adapters_trains_routers_and_a_linear_encoder(small_c
         policy, "transfer", {"c": synthetic_demos(2, 5, 30)}, FAST, **adapter_options("transfer", False)
     )
     enc = policy.denoiser.obs_encoders["c"]
-    assert enc.norms is None and enc.mlp is None and enc.adapters is None
+    assert enc.norms is None and enc.mlp is None and enc.adapters is None and enc.trunk is None
     trained = {n for n, p in policy.named_parameters() if p.requires_grad}
     assert trained == {"denoiser.obs_encoders.c.weight", "denoiser.obs_encoders.c.bias"} | {
         f"denoiser.blocks.{n}.moe.routers.c.weight" for n in range(small_cfg.n_layer)

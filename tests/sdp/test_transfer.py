@@ -9,7 +9,7 @@ from sdp.config import ModelConfig, TaskSpec, TrainConfig
 from sdp.data.dataset import WindowDataset
 from sdp.data.synthetic import OBS_DIMS, synthetic_demos
 from sdp.normalizer import Normalizer
-from sdp.pipeline import run_stage, transfer_ffn_adapter
+from sdp.pipeline import TRANSFER_TRUNK_RANK, run_stage, transfer_ffn_adapter
 from sdp.policy import SparseDiffusionPolicy
 from sdp.stages import Stage, add_task
 from sdp.transfer import pick_source, shared_dims, warm_start_from
@@ -95,7 +95,20 @@ def test_transfer_stage_trains_exactly_the_documented_parts_and_leaves_old_tasks
         for i in (0, 2)
         for w in ("weight", "bias")
     }
+    expected |= {  # the rank-2 trunk update of every attention and cond_encoder map, and the task's
+        # own action projections that come with it
+        f"denoiser.obs_encoders.c.trunk.{kind}_attn.{n}.{m}.{f}"
+        for kind in ("self", "cross")
+        for n in range(small_cfg.n_layer)
+        for m in ("q", "kv", "out")
+        for f in ("a", "b")
+    }
+    expected |= {f"denoiser.obs_encoders.c.trunk.cond_encoder.{i}.{f}" for i in (0, 2) for f in ("a", "b")}
+    expected |= {
+        f"denoiser.obs_encoders.c.action.{m}.{w}" for m in ("input", "output") for w in ("weight", "bias")
+    }
     assert trainable == expected  # the table in sdp/stages.py's docstring
+    assert policy.tasks["c"].trunk_rank == TRANSFER_TRUNK_RANK == 2
     assert policy.tasks["c"].ffn_adapter == transfer_ffn_adapter(small_cfg)
     assert policy.tasks["a"].ffn_adapter == policy.tasks["b"].ffn_adapter == 0  # base, continual: none
     for n, p in policy.named_parameters():
