@@ -90,19 +90,42 @@ class Linear(nn.Module):
         return f"in={self.in_features}, out={self.out_features}, bias={self.bias is not None}"
 
 
+class _LowRankUpdate(torch.autograd.Function):
+    """y0 + (x @ a) @ b for x (M, K), a (K, r), b (r, N), with every product laid out for CPU BLAS:
+    autograd's own backward of `x @ a` runs (K, M) @ (M, r), which took 475 us on a 2560 x 128 map
+    at r = 2 against 85 us for (r, M) @ (M, K) here."""
+
+    @staticmethod
+    def forward(ctx, y0: Tensor, x: Tensor, a: Tensor, b: Tensor) -> Tensor:  # type: ignore[override]  # noqa: ANN001
+        a_t = a.t().contiguous()  # (r, K)
+        xa = nn.functional.linear(x, a_t)  # (M, r)
+        ctx.save_for_backward(x, a_t, b, xa)
+        return torch.addmm(y0, xa, b)
+
+    @staticmethod
+    def backward(ctx, g: Tensor) -> tuple[Tensor, Tensor | None, Tensor, Tensor]:  # type: ignore[override]  # noqa: ANN001
+        x, a_t, b, xa = ctx.saved_tensors
+        dt = g.dtype  # under autocast the saved tensors may be of another dtype than the gradient
+        gxa = nn.functional.linear(g, b.to(dt))  # (M, r) = g @ b^T
+        gb = (xa.to(dt).t() @ g).to(b.dtype)  # (r, N)
+        ga = (gxa.t() @ x.to(dt)).t().to(a_t.dtype)  # (K, r)
+        gx = (gxa @ a_t.to(dt)).to(x.dtype) if ctx.needs_input_grad[1] else None
+        return g, gx, ga, gb
+
+
 class LowRankLinear(nn.Module):
     """A task's low-rank update of a shared Linear: weight = base.weight + a @ b, bias = base.bias.
 
     `base` is the shared trunk's module, referenced, not owned: it is not a submodule, so it is
     neither saved nor trained nor counted with this module (`parameters()` yields `a` and `b`
     only). `b` starts at zero, so a new update computes exactly what `base` computes until it
-    trains. Both paths run the merged weight W + a @ b like a plain Linear's weight: in training it
-    is formed at every call, differentiable in a and b (the (K, N) gradient of the merged weight then
-    gives theirs); at inference it is computed once and kept until `base`, `a` or `b` changes, and
-    goes through the same row-invariant paths (and native kernels, which pack `weight` and `bias`
-    as they pack a Linear's). Training through the rank-r products instead, x @ W + (x @ a) @ b,
-    skips that weight gradient but costs more on CPU: for a 2560 x 128 x 128 map at r = 2, forward
-    and backward on one thread, 4.8 ms against 3.4 ms merged (the frozen map alone: 2.4 ms).
+    trains. Inference runs the merged weight W + a @ b like a plain Linear's weight (`weight`):
+    computed once and kept until `base`, `a` or `b` changes, through the same row-invariant paths
+    (and native kernels, which pack `weight` and `bias` as they pack a Linear's). Training runs the
+    rank-r products instead, x @ W + (x @ a) @ b
+    (`_LowRankUpdate`), which skips the (K, N) weight gradient: for a 2560 x 128 x 128 map at r = 2,
+    forward and backward on 2 threads, the update costs about 0.4 ms beyond the frozen map's 1.1,
+    against 0.9 ms for training through the merged weight.
     """
 
     def __init__(self, base: Linear, rank: int):
@@ -144,7 +167,12 @@ class LowRankLinear(nn.Module):
         return self.base.bias
 
     def forward(self, x: Tensor) -> Tensor:
-        return addmm_rows(x, self.weight, self.bias)
+        if not torch.is_grad_enabled():
+            return addmm_rows(x, self.weight, self.bias)
+        y0 = addmm_rows(x, self.base.weight, self.base.bias)
+        flat = x.reshape(-1, self.in_features)
+        y = _LowRankUpdate.apply(y0.reshape(-1, self.out_features), flat, self.a, self.b)
+        return y.view(*x.shape[:-1], self.out_features)
 
     def extra_repr(self) -> str:
         return f"in={self.in_features}, out={self.out_features}, rank={self.rank}"

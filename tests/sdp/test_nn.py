@@ -47,6 +47,20 @@ def test_a_low_rank_update_owns_only_its_factors_and_starts_as_its_base() -> Non
     assert torch.allclose(y, base(x), atol=1e-6)
     y.square().sum().backward()
     assert lr.b.grad is not None and lr.b.grad.abs().sum() > 0 and lr.a.grad is not None
+    # its hand-written backward against autograd's through the merged weight, b away from zero
+    with torch.no_grad():
+        lr.b.normal_()
+    xg = x.clone().requires_grad_()
+    lr.a.grad = lr.b.grad = None
+    lr(xg).sin().sum().backward()
+    got = (xg.grad, lr.a.grad, lr.b.grad)
+    a2, b2 = lr.a.detach().clone().requires_grad_(), lr.b.detach().clone().requires_grad_()
+    x2 = x.clone().requires_grad_()
+    (x2 @ (base.weight + a2 @ b2) + base.bias).sin().sum().backward()
+    for g1, g2 in zip(got, (x2.grad, a2.grad, b2.grad)):
+        assert g1 is not None and torch.allclose(g1, g2, atol=1e-4, rtol=1e-4)
+    with torch.no_grad():
+        lr.b.zero_()
     with torch.no_grad():
         lr.b.add_(0.1)
         expect = x @ (base.weight + lr.a @ lr.b) + base.bias
