@@ -505,20 +505,24 @@ def _units() -> list[Unit]:
     # its gap to FFT with its own copy of the attention and cond_encoder (session 14), which is 17% of
     # the model: too much for a transfer. A rank-r update of the same maps (sdp/denoiser.py, TaskTrunk
     # with rank > 0; 8,448 r numbers) fits the 2% ceiling at r = 2: t8 + the update, both seeds.
-    # Bread (can's sibling, the other target) with the same update, against bread/d0-t8-lr1e2.
-    for task, seed in (("stack", 0), ("stack", 1), ("bread", 0)):
-        u.append(
-            Unit(
-                f"{task}/d0-t8-tr2" + (f"-s{seed}" if seed else ""),
-                task,
-                "transfer",
-                "can/chain-lr3",
-                steps,
-                f"t8 + a rank-2 trunk update from can/chain-lr3, transfer_lr 1e-2, seed {seed}",
-                train={"transfer_lr": 1e-2, **({"seed": seed} if seed else {})},
-                stage_opts={**t8, "trunk_rank": 2},
+    # Bread (can's sibling, the other target) with the same update, against bread/d0-t8-lr1e2. The
+    # tr0 arms are the same without the update, from the same library (this session's chain), so that
+    # the update is measured apart from the library it starts from.
+    for rank in (2, 0):
+        for task, seed in (("stack", 0), ("stack", 1), ("bread", 0)):
+            what = f"t8 + a rank-{rank} trunk update" if rank else "t8, no trunk update"
+            u.append(
+                Unit(
+                    f"{task}/d0-t8-tr{rank}" + (f"-s{seed}" if seed else ""),
+                    task,
+                    "transfer",
+                    "can/chain-lr3",
+                    steps,
+                    f"{what} from can/chain-lr3, transfer_lr 1e-2, seed {seed}",
+                    train={"transfer_lr": 1e-2, **({"seed": seed} if seed else {})},
+                    stage_opts={**t8, "trunk_rank": rank},
+                )
             )
-        )
     # Transfer units that name no FFN adapters were measured before they existed (run_stage's
     # default was none): pinned to none, so that they reproduce now that transfer's default has them.
     # Likewise they trained at `lr` (transfer_lr did not exist): pinned to it.

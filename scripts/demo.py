@@ -4,7 +4,8 @@
    already there).
 2. `sdp serve` in the background, its logs and PID in the data dir (reused if already running).
 3. lift (base stage), then can (continual: new experts, old tasks frozen), then bread (transfer:
-   only a new router, obs encoder and norm adapters over the existing experts; bread is can's
+   only a new router, obs encoder, small adapters and a rank-2 update of the trunk's attention of
+   its own, 1.95% of the parameters, over the existing experts; bread is can's
    sibling, the kind of target the library covers: stack needs a placing skill it lacks, see
    docs/transfer_study.md). After each stage every task learned so far is
    evaluated in simulation, which fills the continual success matrix.

@@ -29,11 +29,14 @@ PAIRS = [
     ("stack", "stack/mt-t8-lr1e2-s1", "stack/scratch-lr3-s1"),
     ("stack", "stack/d0-t8-tr2", "stack/scratch-lr3"),  # session 15: + a rank-2 trunk update
     ("stack", "stack/d0-t8-tr2-s1", "stack/scratch-lr3-s1"),
+    ("stack", "stack/d0-t8-tr0", "stack/scratch-lr3"),  # the same library, no trunk update
+    ("stack", "stack/d0-t8-tr0-s1", "stack/scratch-lr3-s1"),
     ("bread", "bread/dlib-t8-2k", "bread/scratch-2k"),
     ("bread", "bread/d0-t8", "bread/scratch-lr3"),
     ("bread", "bread/d0-t8-lr1e2", "bread/scratch-lr3"),
     ("bread", "bread/d0-t8-2k", "bread/scratch-lr3-2k"),
     ("bread", "bread/d0-t8-tr2", "bread/scratch-lr3"),
+    ("bread", "bread/d0-t8-tr0", "bread/scratch-lr3"),
 ]
 
 
@@ -61,6 +64,12 @@ POOLED = [
         "stack",
         1000,
         ["stack/d0-t8-tr2", "stack/d0-t8-tr2-s1"],
+        ["stack/scratch-lr3", "stack/scratch-lr3-s1"],
+    ),
+    (
+        "stack",
+        1000,
+        ["stack/d0-t8-tr0", "stack/d0-t8-tr0-s1"],
         ["stack/scratch-lr3", "stack/scratch-lr3-s1"],
     ),
 ]
@@ -255,8 +264,10 @@ def transfer_section(path: Path = RESULTS, steps_path: Path = STAGE_STEPS) -> li
         "From `benchmarks/transfer_study.py` (in-library stages on the learn jobs' code path, 100 default",
         "scripted demos per task, 50 evaluation episodes on seeds disjoint from the demos'). A transfer",
         "stage trains the new task's routers, its observation encoder (linear + residual MLP, warm-started",
-        "from the closest task), its norm adapters and its FFN adapters (r = d/4); every expert, attention",
-        "and embedding stays frozen. Both arms of a row train the same steps on the same demos. Train wall",
+        "from the closest task), its norm adapters, its FFN adapters (r = d/4) and, since session 15, a",
+        "rank-2 update of every attention and cond_encoder map with its own action projections",
+        "(`trunk_rank`; the `-tr2` units, against `-tr0` without it from the same library); every expert,",
+        "shared weight and embedding stays frozen. Both arms of a row train the same steps on the same demos. Train wall",
         "times come from a shared 2-core host (other runs beside them); the per-step ratio measured side by",
         "side is below the table.",
         "",
@@ -273,7 +284,13 @@ def transfer_section(path: Path = RESULTS, steps_path: Path = STAGE_STEPS) -> li
             f"One optimizer step on the default model, side by side in {s['rounds']} rounds (`benchmarks/stage_steps.py`,"
             f" {s['cpu_model']}, {s['threads']} thread{'s' if s['threads'] != 1 else ''}): base {rows['base']['s_per_step']:.3f} s, continual"
             f" {rows['continual']['s_per_step']:.3f} s ({rows['continual']['over_base']:.2f}×), transfer"
-            f" {rows['transfer']['s_per_step']:.3f} s (**{s['transfer_over_base']:.2f}×** a base step; goal 0.7).",
+            f" {rows['transfer']['s_per_step']:.3f} s (**{s['transfer_over_base']:.2f}×** a base step; goal 0.7)"
+            + (
+                f"; without its trunk update a transfer step is {rows['transfer, trunk_rank 0']['over_base']:.2f}×,"
+                f" so the update costs {s['trunk_rank2_over_rank0']:.2f}× a step."
+                if "trunk_rank2_over_rank0" in s
+                else "."
+            ),
             "",
         ]
     out += [
