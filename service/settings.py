@@ -163,12 +163,20 @@ def normalize_db_url(url: str) -> str:
 def broker_settings(settings: Settings) -> tuple[str, dict[str, Any]]:
     """(broker URL, Celery `broker_transport_options`) for the API's client and for the workers.
 
-    The default is kombu's server-less filesystem transport in `<data dir>/broker`: producer and
-    consumer read and write the same `queue` folder. With SDP_BROKER_URL set (e.g. Redis) the
+    The default is kombu's server-less filesystem transport in `<data dir>/broker`, with messages
+    written whole (service/broker_fs.py): producer and consumer read and write the same `queue`
+    folder. With SDP_BROKER_URL set (e.g. Redis) the
     options are empty.
     """
     if settings.broker_url:
+        if settings.broker_url.startswith("filesystem://"):
+            from service.broker_fs import register
+
+            register()  # messages written whole (service/broker_fs.py)
         return settings.broker_url, {}
+    from service.broker_fs import register
+
+    register()
     root = (settings.data_dir / "broker").resolve()
     folders = {
         "data_folder_in": root / "queue",

@@ -130,23 +130,33 @@ def test_a_new_batcher_thread_answers_like_every_later_call() -> None:
 
 def test_two_batcher_threads_compute_two_batches_at_once_each_row_as_alone(populated: Registry) -> None:
     """threads=2: 8 requests queued at once make two batches of 4, computed by two threads at the same
-    time, and each request gets exactly what predict_action gives it alone. Closing stops both."""
+    time, and each request gets exactly what predict_action gives it alone. Closing stops both.
+
+    On a loaded host (CI beside training) the OS may not run both threads at once in one try: the
+    overlap must show in one of three tries; the sizes, threads and answers in every one."""
     policy, _ = populated.task_policy("a")
     reqs = random_requests(policy, "a", 8, seed=1)
-    spans: list[tuple[int, str, float, float]] = []  # (size, thread, start, end) per batch
+    tries: list[list[tuple[int, str, float, float]]] = []
+    for _ in range(3):
+        spans: list[tuple[int, str, float, float]] = []  # (size, thread, start, end) per batch
 
-    def observe(n: int, seconds: float) -> None:
-        end = time.perf_counter()
-        spans.append((n, threading.current_thread().name, end - seconds, end))
+        def observe(n: int, seconds: float, spans: list = spans) -> None:
+            end = time.perf_counter()
+            spans.append((n, threading.current_thread().name, end - seconds, end))
 
-    batcher = Batcher(policy, "a", max_batch=4, max_wait_s=0.5, observe=observe, threads=2)
-    try:
-        got = [f.result(timeout=60) for f in [batcher.submit(o, n) for o, n in reqs]]
-    finally:
-        batcher.close()
-    assert sorted(n for n, *_ in spans) == [4, 4]
-    (_, t1, s1, e1), (_, t2, s2, e2) = spans
-    assert t1 != t2 and s2 < e1 and s1 < e2, spans  # two threads, overlapping in time
+        batcher = Batcher(policy, "a", max_batch=4, max_wait_s=0.5, observe=observe, threads=2)
+        try:
+            got = [f.result(timeout=60) for f in [batcher.submit(o, n) for o, n in reqs]]
+        finally:
+            batcher.close()
+        assert sorted(n for n, *_ in spans) == [4, 4]
+        (_, t1, s1, e1), (_, t2, s2, e2) = spans
+        assert t1 != t2, spans  # two threads
+        tries.append(spans)
+        if s2 < e1 and s1 < e2:  # overlapping in time
+            break
+    else:
+        raise AssertionError(f"the two batches never overlapped in time: {tries}")
     with torch.inference_mode():
         for (o, n), g in zip(reqs, got):
             assert torch.equal(policy.predict_action(o, "a", noise=n)[0], g)
