@@ -4,6 +4,7 @@ written whole, so a consumer never reads a message that is still being written."
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 from kombu import Connection
@@ -37,3 +38,44 @@ def test_the_embedded_broker_writes_whole_messages_and_skips_part_files(tmp_path
         q.close()
     assert got == ["job-1", "job-2"]
     assert part.exists() and not list(folder.glob("*.sdp-test.msg"))
+
+
+def test_a_consumer_polling_while_a_producer_writes_gets_every_message_whole(tmp_path: Path) -> None:
+    """A producer thread puts 500 messages while the consumer drains the queue as fast as it can:
+    every message arrives once, and whole. (The window in which kombu's own transport lets a
+    consumer read a message still being written is narrow: this test passed 5 of 5 runs with kombu's
+    transport too, so it guards delivery under concurrency rather than reproducing that race.)"""
+    import threading
+
+    url, options = broker_settings(Settings(data_dir=tmp_path))
+    n, errors = 500, []
+
+    def produce() -> None:
+        try:
+            with Connection(url, transport_options=options) as conn:
+                q = conn.SimpleQueue("stress")
+                for i in range(n):
+                    q.put({"i": i})
+                q.close()
+        except Exception as e:  # noqa: BLE001 - reported below
+            errors.append(e)
+
+    got: list[int] = []
+    with Connection(url, transport_options=options) as conn:
+        # the consumer binds the queue first, as a worker does at start: kombu creates an exchange's
+        # table file as it does a message (empty, then written), which service/broker_fs.py leaves
+        # as it is; once the table exists, later bindings update it under a lock
+        q = conn.SimpleQueue("stress")
+        producer = threading.Thread(target=produce)
+        producer.start()
+        deadline = time.monotonic() + 60
+        while len(got) < n and time.monotonic() < deadline and not errors:
+            try:
+                m = q.get(timeout=0.2)
+            except q.Empty:
+                continue
+            got.append(m.payload["i"])
+            m.ack()
+        q.close()
+    producer.join()
+    assert not errors and sorted(got) == list(range(n))  # order within a millisecond is by uuid, as in kombu
