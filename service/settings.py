@@ -168,15 +168,11 @@ def broker_settings(settings: Settings) -> tuple[str, dict[str, Any]]:
     folder. With SDP_BROKER_URL set (e.g. Redis) the
     options are empty.
     """
-    if settings.broker_url:
-        if settings.broker_url.startswith("filesystem://"):
-            from service.broker_fs import register
-
-            register()  # messages written whole (service/broker_fs.py)
-        return settings.broker_url, {}
     from service.broker_fs import register
 
-    register()
+    register()  # filesystem:// writes messages whole (service/broker_fs.py); other URLs ignore it
+    if settings.broker_url:
+        return settings.broker_url, {}
     root = (settings.data_dir / "broker").resolve()
     folders = {
         "data_folder_in": root / "queue",
