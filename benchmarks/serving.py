@@ -21,7 +21,12 @@ Python caller on httpx is recorded too (`http_p50_httpx_s`).
 
 Two servers run side by side on 127.0.0.1: one on a registry holding only task t0, one on a registry
 where t1..t{N-1} were added as continual stages (the expert pool grows by 4 per layer each time).
-Policies are the default ModelConfig, trained for 2 steps (latency does not depend on the weights).
+Policies are the default ModelConfig, trained for 2 steps. Latency depends on the weights only
+through the routing: how many distinct experts a chunk touches, recorded for the first and the
+newest task (`routing`). Routers trained longer touch fewer: with 300 steps a task on synthetic
+data (MI loss on), the newest of 16 tasks touched 7.2 distinct experts per DDIM step and layer
+against 10.8 at 2 steps (the first task: 5.5 and 5.3), and its in-process chunk was 1.38x the first
+task's against 1.35x (one run each, session 16, with training beside it).
 Prints a Markdown table and writes benchmarks/results/serving.json. `--expert-dtype float16` runs the
 servers and the in-process baseline with float16 expert weights (SDP_EXPERT_DTYPE, sdp.kernels) and
 writes serving_float16.json instead.
@@ -55,6 +60,7 @@ from sdp.config import ModelConfig, TaskSpec, TrainConfig  # noqa: E402
 from sdp.data.dataset import WindowDataset  # noqa: E402
 from sdp.data.synthetic import OBS_DIMS, synthetic_demos  # noqa: E402
 from sdp.machine import cpu_model  # noqa: E402
+from sdp.moe import RoutingRecord  # noqa: E402
 from sdp.normalizer import Normalizer  # noqa: E402
 from sdp.stages import Stage, add_task  # noqa: E402
 from sdp.train import train  # noqa: E402
@@ -78,6 +84,23 @@ def build(reg: Registry, job: str, task: str, kind: int) -> Any:
     train(policy, {task: ds}, TRAIN)
     compute_usage(policy, task, ds, n_windows=64)
     return export_stage(policy, lib.mode, [task], ids), lib.parent_trunk
+
+
+def distinct_experts(reg: Registry, task: str) -> dict[str, Any]:
+    """How many experts one batch-1 chunk of `task` touches in each layer: per DDIM step (the
+    weights a step streams) and over the whole chunk (what must stay in cache between steps). A
+    router that sees a larger pool spreads its tokens over more of it: P1's cost."""
+    policy, _ = reg.task_policy(task)
+    body = obs_body(0)
+    obs = {k: torch.tensor(v)[None] for k, v in body["obs"].items()}
+    rec = RoutingRecord()
+    policy.predict_action(obs, task, generator=torch.Generator().manual_seed(0), record=rec)
+    layers = len(policy.moe_layers)
+    return {
+        "candidates": len(policy.moe_layers[0].routers[task].candidates),
+        "per_step_mean": statistics.mean(len(c.unique()) for c in rec.choices),
+        "per_chunk_by_layer": [len(torch.cat(rec.choices[i::layers]).unique()) for i in range(layers)],
+    }
 
 
 def free_port() -> int:
@@ -194,6 +217,7 @@ def main() -> None:
             reg.register_stage(f"job-t{i}", outputs, {}, parent)
         train_s, register_s = train_s + t1 - t0, register_s + time.perf_counter() - t1
     pool = len(reg_n.list_experts(layer=0))
+    routing = {t: distinct_experts(reg_n, t) for t in ("t0", f"t{args.tasks - 1}")}
     print(
         f"registries: 1 task / {args.tasks} tasks, {pool} experts per layer "
         f"(stages built in {train_s:.1f} s, registered with golden checks in {register_s:.1f} s)"
@@ -280,6 +304,12 @@ def main() -> None:
         op, goal = goals[key]
         ok = ratios[key] <= goal if op == "<=" else ratios[key] >= goal
         print(f"| {label} | {ratios[key]:.3f} {'ok' if ok else 'MISSED'} | {op} {goal} | {values} |")
+    for t, r in routing.items():
+        print(
+            f"{t}: {r['candidates']} candidate experts per layer; a batch-1 chunk touches "
+            f"{r['per_step_mean']:.1f} distinct experts per DDIM step and layer, {r['per_chunk_by_layer']} "
+            "over the chunk, by layer"
+        )
     print(
         f"\nthe same /act from httpx: p50 {med['http_p50_httpx_s'] * 1e3:.2f} ms "
         f"({med['http_p50_httpx_s'] / med['inproc_p50_s']:.3f}x in-process); the load generator's own CPU: "
@@ -293,6 +323,7 @@ def main() -> None:
         "rounds": rounds,
         "config": {**vars(args), "model": "ModelConfig() defaults", "experts_per_layer": pool},
         "batch_size_buckets": batch_counts,
+        "routing": routing,
         "machine": {
             "platform": platform.platform(),
             "cpu": cpu_model(),

@@ -31,9 +31,12 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import ctypes
 import logging
 import queue
 import secrets
+import sys
 import threading
 import time
 from collections import OrderedDict
@@ -108,6 +111,19 @@ def prepare_obs(spec: TaskSpec, n_obs_steps: int, obs: dict[str, Any]) -> dict[s
         frames = decode_camera(canon[key], key, To, spec.image_size)  # (To, H, W, 3) uint8
         out[key] = torch.from_numpy(frames)[None]  # (1, To, H, W, 3)
     return out
+
+
+_PR_SET_NAME = 15
+
+
+def set_os_thread_name(name: str) -> None:
+    """Name the calling thread in the OS too (Linux keeps 15 bytes; `top -H`, `ps -L`, py-spy and
+    /proc/<pid>/task/<tid>/comm show it), so that a profile tells the batchers from the event loop.
+    Python names threads only for itself. Elsewhere, or without prctl, it does nothing."""
+    if not sys.platform.startswith("linux"):
+        return
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(None).prctl(_PR_SET_NAME, name.encode()[:15], 0, 0, 0)
 
 
 def _predict(
@@ -217,6 +233,7 @@ class Batcher:
         # its own setting only at the thread's first parallel_for. A matmul before that would run with
         # another thread count than every later one, and round differently: size it first.
         torch.set_num_threads(torch.get_num_threads())
+        set_os_thread_name("sdp-batcher")
         while True:
             first = self._q.get()
             if first is None:
@@ -274,7 +291,12 @@ class PolicyServer:
         self._db_down_until = 0.0  # monotonic time; before it, aliases are not read from the database
         # alias reads run here, with a deadline: a server that hangs (frozen, stuck on its disk) holds
         # one of these threads, not the request
-        self._alias_reads = ThreadPoolExecutor(max_workers=8, thread_name_prefix="sdp-alias-read")
+        self._alias_reads = ThreadPoolExecutor(
+            max_workers=8,
+            thread_name_prefix="sdp-alias-read",
+            initializer=set_os_thread_name,
+            initargs=("sdp-alias-read",),
+        )
 
     # -- cache ------------------------------------------------------------------------------------
     def get(self, task: str, version: int) -> ServedPolicy:

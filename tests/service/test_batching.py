@@ -4,10 +4,12 @@ it gets alone."""
 from __future__ import annotations
 
 import re
+import sys
 import threading
 import time
 from typing import Any
 
+import pytest
 import torch
 from fastapi.testclient import TestClient
 
@@ -185,3 +187,23 @@ def test_a_failing_metrics_callback_neither_loses_answers_nor_stops_the_batcher(
         assert torch.equal(policy.predict_action(reqs[0][0], "a", noise=reqs[0][1])[0], first)
         assert torch.equal(policy.predict_action(reqs[1][0], "a", noise=reqs[1][1])[0], second)
     assert batcher.batches == 2
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="OS thread names are read from /proc")
+def test_batcher_threads_carry_their_name_in_the_os(populated: Registry) -> None:
+    """`top -H`, py-spy and benchmarks/serving_anatomy.py tell the batchers from the event loop by
+    the OS thread name (Python's own thread names stay inside Python)."""
+    policy, _ = populated.task_policy("a")
+    names: list[str] = []
+
+    def observe(n: int, s: float) -> None:  # runs in the batcher thread that computed the batch
+        with open(f"/proc/self/task/{threading.get_native_id()}/comm") as f:
+            names.append(f.read().strip())
+
+    batcher = Batcher(policy, "a", max_batch=4, observe=observe, threads=2)
+    for o, n in random_requests(policy, "a", 3, seed=1):
+        batcher.submit(o, n).result(timeout=30)
+    batcher.close()
+    assert names and set(names) == {"sdp-batcher"}
+    with open(f"/proc/self/task/{threading.get_native_id()}/comm") as f:
+        assert f.read().strip() != "sdp-batcher"  # the caller's thread keeps its own name
