@@ -105,6 +105,14 @@ def main() -> None:
     ap.add_argument("--demos", type=int, default=100, help="scripted demos per task")
     ap.add_argument("--steps", type=int, default=3000, help="optimizer steps per stage")
     ap.add_argument("--episodes", type=int, default=50, help="evaluation episodes per task")
+    ap.add_argument(
+        "--can-episodes",
+        type=int,
+        default=None,
+        help="episodes of can's own evaluation (default: --episodes). Can's episodes run up to 400 "
+        "steps, each rendering both cameras; lift after can always runs --episodes, to compare "
+        "episode by episode",
+    )
     ap.add_argument("--size", type=int, default=84, help="camera frames are size x size")
     ap.add_argument("--encoder", default="cnn", choices=["cnn", "resnet18"])
     ap.add_argument(
@@ -161,9 +169,16 @@ def main() -> None:
     # Resumable: every finished phase is saved at once, and a rerun skips the phases already in the file
     # (the registry lives in <data-dir>/service, so the tasks learnt so far are still there).
     report: dict[str, Any] = json.loads(out.read_text()) if out.exists() else {}
+    # Each phase keeps the options it ran with: a resumed run may give can other options (fewer demos,
+    # steps or episodes) than lift had. Phases recorded before phases kept them ran with the file's args.
+    mine = {k: str(v) for k, v in vars(args).items()}
+    for section in (report.get(name) for name in ("render", "lift", "can", "lift_after_can")):
+        for rec in (section or {}).values():
+            if isinstance(rec, dict) and "args" not in rec and "args" in report:
+                rec["args"] = report["args"]
     # the spatial softmax temperature the service gives new camera tasks (TaskSpec.vision_temperature)
     report.update(
-        args={k: str(v) for k, v in vars(args).items()},
+        args=mine,
         keys=KEYS,
         vision_temperature=VISION_TEMPERATURE,
         cpu=f"{cpu_model()} ({os.cpu_count()} cores)",
@@ -178,7 +193,7 @@ def main() -> None:
         if path[1] in section:
             print(f"{path[0]} {path[1]}: done before, kept")
             return
-        section[path[1]] = fn()
+        section[path[1]] = {**fn(), "args": mine}
         save()
 
     def rendered(t: str) -> None:
@@ -198,7 +213,7 @@ def main() -> None:
         if args.eval_every
         else {}
     )
-    ev = lambda t: lambda: evaluated(client, t, args.episodes, args.eval_seed, args.max_steps)  # noqa: E731
+    ev = lambda t, n=args.episodes: lambda: evaluated(client, t, n, args.eval_seed, args.max_steps)  # noqa: E731
     with Service(d / "service", env) as client:
         rendered("lift")
         phase(("lift", "train"), lambda: learn(client, "lift", frames_file("lift"), args.steps, curve))
@@ -207,7 +222,7 @@ def main() -> None:
             return
         rendered("can")
         phase(("can", "train"), lambda: learn(client, "can", frames_file("can"), args.steps, curve))
-        phase(("can", "evaluate"), ev("can"))
+        phase(("can", "evaluate"), ev("can", args.can_episodes or args.episodes))
         phase(("lift_after_can", "evaluate"), ev("lift"))
     same = (
         report["lift_after_can"]["evaluate"]["episode_success"]

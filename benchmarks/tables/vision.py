@@ -10,7 +10,8 @@ from benchmarks.tables.render import cell
 from sdp.config import ModelConfig
 
 # the run's options that the command line shows when set
-FLAGS = ("width", "batch", "lr", "steps", "eval_every", "eval_episodes")
+FLAGS = ("demos", "width", "batch", "lr", "steps", "eval_every", "eval_episodes", "can_episodes", "only")
+DEFAULTS = {"demos": "100"}  # left out of the command line at their default
 
 
 def command(args: dict[str, str]) -> str:
@@ -18,7 +19,7 @@ def command(args: dict[str, str]) -> str:
     flags = [
         f"--{k.replace('_', '-')} {args[k]}"
         for k in FLAGS
-        if args.get(k) not in (None, "None")
+        if args.get(k) not in (None, "None", DEFAULTS.get(k))
         and (k != "eval_episodes" or args.get("eval_every") not in (None, "None"))
     ]
     return " ".join(["python benchmarks/vision_lift.py", *flags])
@@ -37,6 +38,21 @@ def vision_section(path: Path = RESULTS) -> list[str]:
         return []
     r: dict[str, Any] = json.loads(path.read_text())
     args = r.get("args", {})
+    # each stage's own options (vision_lift.py keeps them per phase; older files: the run's)
+    staged = {t: ((r.get(t) or {}).get("train") or {}).get("args") for t in ("lift", "can")}
+    runs = [a for a in dict.fromkeys(json.dumps(a, sort_keys=True) for a in staged.values() if a)]
+    if len(runs) > 1:  # lift and can ran with other options: say each stage's
+        lift_a, can_a = staged["lift"] or {}, staged["can"] or {}
+        per_stage = (
+            f"lift {lift_a.get('steps')} steps on {lift_a.get('demos')} scripted demos, can "
+            f"{can_a.get('steps')} steps on {can_a.get('demos')},"
+        )
+        cmd = f"`{command(lift_a)}`, then `{command(can_a)}`"
+        args = lift_a
+    else:
+        args = staged["lift"] or args
+        per_stage = f"{args.get('steps')} steps per stage, {args.get('demos')} scripted demos per task,"
+        cmd = f"`{command(args)}`"
     out = [
         "## Camera observations: lift, then can, from images (issue 15)",
         "",
@@ -46,9 +62,9 @@ def vision_section(path: Path = RESULTS) -> list[str]:
         f"Each camera goes through the task's own small CNN (GroupNorm, spatial softmax at temperature "
         f"{r.get('vision_temperature', 1.0)}; first conv {args.get('width') if args.get('width') not in (None, 'None') else ModelConfig().vision_width}",
         f"channels), batch {args.get('batch')}, peak lr {args.get('lr') if args.get('lr') not in (None, 'None') else '1e-3'}, "  # runs before --lr trained at 1e-3
-        f"{args.get('steps')} steps per stage, {args.get('demos')} scripted demos",
-        f"per task, rendered live with both cameras. Evaluations place episode i at episode_seed({args.get('eval_seed', 0)}, i).",
-        f"Command: `{command(args)}` (resumable by phase; data in `paper-work/vision_lift`)."
+        + per_stage,
+        f"rendered live with both cameras. Evaluations place episode i at episode_seed({args.get('eval_seed', 0)}, i).",
+        f"Command: {cmd} (resumable by phase; data in `paper-work/vision_lift`)."
         + (f" Host: {r['cpu']}." if r.get("cpu") else ""),
         "",
         "| Phase | Wall | Detail |",

@@ -68,3 +68,31 @@ def test_the_command_leaves_out_unset_options_and_a_curve_size_without_a_curve()
 
 def test_no_run_no_section(tmp_path: Path) -> None:
     assert vision_section(tmp_path / "absent.json") == []
+
+
+def test_stages_run_with_other_options_each_get_their_own_command(tmp_path: Path) -> None:
+    """A resumed run may give can fewer demos and steps than lift: each stage's own options are
+    kept with its phases (vision_lift.py) and the section says both."""
+    common = {"width": "16", "batch": "128", "lr": "0.003", "eval_seed": "100000"}
+    lift_args = common | {"demos": "200", "steps": "6000", "only": "lift"}
+    can_args = common | {"demos": "100", "steps": "3000", "can_episodes": "20"}
+    train = {"steps": 6000, "samples_per_s": 400.0, "stage": "base", "train_wall_s": 1900.0}
+    run = {
+        "args": can_args,
+        "render": {"lift": {"wall_s": 900.0, "demos": 200, "samples": 8993, "args": lift_args}},
+        "lift": {"train": train | {"args": lift_args}, "evaluate": _eval(44) | {"args": lift_args}},
+        "can": {
+            "train": train | {"steps": 3000, "stage": "continual", "args": can_args},
+            "evaluate": _eval(10) | {"n_episodes": 20, "args": can_args},
+        },
+    }
+    path = tmp_path / "vision_lift.json"
+    path.write_text(json.dumps(run))
+    text = "\n".join(vision_section(path))
+    assert "lift 6000 steps on 200 scripted demos, can 3000 steps on 100,\nrendered live" in text
+    lift_cmd = "python benchmarks/vision_lift.py --demos 200 --width 16 --batch 128 --lr 0.003 --steps 6000 --only lift"
+    can_cmd = (
+        "python benchmarks/vision_lift.py --width 16 --batch 128 --lr 0.003 --steps 3000 --can-episodes 20"
+    )
+    assert f"Command: `{lift_cmd}`, then `{can_cmd}` (resumable by phase" in text
+    assert "| train can | 31.7 min | 3000 steps at 400.0 samples/s, continual stage |" in text
