@@ -103,6 +103,24 @@ def distinct_experts(reg: Registry, task: str) -> dict[str, Any]:
     }
 
 
+def machine() -> dict[str, Any]:
+    """The host a serving benchmark ran on, for its JSON."""
+    return {
+        "platform": platform.platform(),
+        "cpu": cpu_model(),
+        "cpus": os.cpu_count(),
+        "torch": torch.__version__,
+        "kernels": kernels.kernel_name(),
+        "load_avg_1m": os.getloadavg()[0],
+    }
+
+
+def write_result(result: dict[str, Any], out: Path) -> None:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2))
+    print(f"\nwrote {out.relative_to(ROOT)}")
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -324,18 +342,9 @@ def main() -> None:
         "config": {**vars(args), "model": "ModelConfig() defaults", "experts_per_layer": pool},
         "batch_size_buckets": batch_counts,
         "routing": routing,
-        "machine": {
-            "platform": platform.platform(),
-            "cpu": cpu_model(),
-            "cpus": os.cpu_count(),
-            "torch": torch.__version__,
-            "kernels": kernels.kernel_name(),
-            "load_avg_1m": os.getloadavg()[0],
-        },
+        "machine": machine(),
     }
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2))
-    print(f"\nwrote {out.relative_to(ROOT)}")
+    write_result(result, out)
 
 
 if __name__ == "__main__":

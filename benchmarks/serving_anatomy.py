@@ -25,9 +25,7 @@ Prints tables and writes benchmarks/results/serving_anatomy.json.
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
 import statistics
 import sys
 import tempfile
@@ -42,8 +40,6 @@ import httpx  # noqa: E402
 import torch  # noqa: E402
 
 from benchmarks import serving  # noqa: E402
-from sdp import kernels  # noqa: E402
-from sdp.machine import cpu_model  # noqa: E402
 from service.db import upgrade  # noqa: E402
 from service.registry import Registry  # noqa: E402
 
@@ -229,18 +225,9 @@ def main() -> None:
         "measured_over_serial": l_rps / s_rps,
         "cores_busy": busy,
         "config": vars(args),
-        "machine": {
-            "platform": platform.platform(),
-            "cpu": cpu_model(),
-            "cpus": cores,
-            "torch": torch.__version__,
-            "kernels": kernels.kernel_name(),
-            "load_avg_1m": os.getloadavg()[0],
-        },
+        "machine": serving.machine(),
     }
-    OUT.parent.mkdir(parents=True, exist_ok=True)
-    OUT.write_text(json.dumps(result, indent=2))
-    print(f"\nwrote {OUT.relative_to(ROOT)}")
+    serving.write_result(result, OUT)
 
 
 if __name__ == "__main__":
