@@ -32,6 +32,7 @@ sys.path.insert(0, str(ROOT))
 from benchmarks.tables.service_run import Service, wait_job  # noqa: E402
 from sdp.config import VISION_TEMPERATURE, ModelConfig, TrainConfig  # noqa: E402
 from sdp.data.robomimic import write_demos  # noqa: E402
+from sdp.data.types import DemoSet  # noqa: E402
 from sdp.machine import cpu_model  # noqa: E402
 from sdp.sim.cameras import DEFAULT_CAMERAS, Cameras  # noqa: E402
 from sdp.sim.scripted import collect_demos  # noqa: E402
@@ -45,18 +46,36 @@ KEYS = [
 ]
 
 
-def render(task: str, n: int, size: int, out: Path, seed: int) -> dict[str, Any]:
+def render(task: str, n: int, size: int, out: Path, seed: int, object_seeds: int = 1) -> dict[str, Any]:
     """Scripted demos of `task` with both cameras, written to `out` with its timings beside it in
-    `<out>.json` (both reused when they exist: `--render TASK` may have made them in another process)."""
+    `<out>.json` (both reused when they exist: `--render TASK` may have made them in another process).
+
+    `object_seeds` > 1 splits the demos over that many envs, built with seeds seed .. seed + k - 1.
+    robosuite draws some objects' sizes when it builds an env (Lift's cube: 2.0 to 2.2 cm a side, per
+    axis), and our envs keep them for every episode (no hard reset). So demos from one env all show
+    one cube, and an evaluation, whose env is built with its own seed, shows another."""
     meta = out.with_suffix(".json")
     if out.exists():
         return {**(json.loads(meta.read_text()) if meta.exists() else {}), "file": str(out), "reused": True}
     t0 = time.perf_counter()
-    demos, stats = collect_demos(task, n, seed=seed, cameras=Cameras(DEFAULT_CAMERAS, size, size))
+    cams = Cameras(DEFAULT_CAMERAS, size, size)
+    sets = [
+        collect_demos(task, n // object_seeds + (k < n % object_seeds), seed=seed + k, cameras=cams)[0]
+        for k in range(object_seeds)
+    ]
+    demos = DemoSet(episodes=[e for d in sets for e in d.episodes], env_args=sets[0].env_args)
+    for i, e in enumerate(demos.episodes):
+        e.name = f"demo_{i}"
     tmp = out.with_suffix(".partial.hdf5")
     write_demos(tmp, demos)
     wall = time.perf_counter() - t0
-    rec = {"file": str(out), "demos": len(demos.episodes), "samples": demos.n_samples, "wall_s": wall}
+    rec = {
+        "file": str(out),
+        "demos": len(demos.episodes),
+        "samples": demos.n_samples,
+        "wall_s": wall,
+        "object_seeds": object_seeds,
+    }
     meta.write_text(json.dumps(rec))
     tmp.rename(out)  # whole or absent: a run that reads it never sees half a file
     return rec
@@ -137,6 +156,13 @@ def main() -> None:
     )
     ap.add_argument("--seed", type=int, default=0, help="the demos' seed")
     ap.add_argument(
+        "--object-seeds",
+        type=int,
+        default=1,
+        help="spread the demos over this many envs (seeds --seed onwards), so that objects whose size "
+        "robosuite draws when it builds an env (Lift's cube) vary across the demos",
+    )
+    ap.add_argument(
         "--eval-seed",
         type=int,
         default=100_000,
@@ -163,7 +189,7 @@ def main() -> None:
 
     if args.render:
         t = args.render
-        print(json.dumps(render(t, args.demos, args.size, frames_file(t), args.seed)))
+        print(json.dumps(render(t, args.demos, args.size, frames_file(t), args.seed, args.object_seeds)))
         return
     out = d / "vision_lift.json"
     # Resumable: every finished phase is saved at once, and a rerun skips the phases already in the file
@@ -197,7 +223,10 @@ def main() -> None:
         save()
 
     def rendered(t: str) -> None:
-        phase(("render", t), lambda: render(t, args.demos, args.size, frames_file(t), args.seed))
+        phase(
+            ("render", t),
+            lambda: render(t, args.demos, args.size, frames_file(t), args.seed, args.object_seeds),
+        )
 
     if args.only == "render":
         rendered("lift")
