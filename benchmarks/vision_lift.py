@@ -32,7 +32,6 @@ sys.path.insert(0, str(ROOT))
 from benchmarks.tables.service_run import Service, wait_job  # noqa: E402
 from sdp.config import VISION_TEMPERATURE, ModelConfig, TrainConfig  # noqa: E402
 from sdp.data.robomimic import write_demos  # noqa: E402
-from sdp.data.types import DemoSet  # noqa: E402
 from sdp.machine import cpu_model  # noqa: E402
 from sdp.sim.cameras import DEFAULT_CAMERAS, Cameras  # noqa: E402
 from sdp.sim.scripted import collect_demos  # noqa: E402
@@ -50,22 +49,14 @@ def render(task: str, n: int, size: int, out: Path, seed: int, object_seeds: int
     """Scripted demos of `task` with both cameras, written to `out` with its timings beside it in
     `<out>.json` (both reused when they exist: `--render TASK` may have made them in another process).
 
-    `object_seeds` > 1 splits the demos over that many envs, built with seeds seed .. seed + k - 1.
-    robosuite draws some objects' sizes when it builds an env (Lift's cube: 2.0 to 2.2 cm a side, per
-    axis), and our envs keep them for every episode (no hard reset). So demos from one env all show
-    one cube, and an evaluation, whose env is built with its own seed, shows another."""
+    `object_seeds` > 1 spreads the demos over that many envs (sdp.sim.scripted.collect_demos), so
+    that the cube's size varies across them as it does between an evaluation's env and theirs."""
     meta = out.with_suffix(".json")
     if out.exists():
         return {**(json.loads(meta.read_text()) if meta.exists() else {}), "file": str(out), "reused": True}
     t0 = time.perf_counter()
     cams = Cameras(DEFAULT_CAMERAS, size, size)
-    sets = [
-        collect_demos(task, n // object_seeds + (k < n % object_seeds), seed=seed + k, cameras=cams)[0]
-        for k in range(object_seeds)
-    ]
-    demos = DemoSet(episodes=[e for d in sets for e in d.episodes], env_args=sets[0].env_args)
-    for i, e in enumerate(demos.episodes):
-        e.name = f"demo_{i}"
+    demos, _ = collect_demos(task, n, seed=seed, cameras=cams, object_seeds=object_seeds)
     tmp = out.with_suffix(".partial.hdf5")
     write_demos(tmp, demos)
     wall = time.perf_counter() - t0

@@ -589,8 +589,16 @@ def collect_demos(
     progress: Callable[[int, int, int], None] | None = None,
     cameras: Cameras | None = None,
     workers: int = 1,
+    object_seeds: int = 1,
 ) -> tuple[DemoSet, CollectStats]:
     """Run the scripted demonstrator for `episodes` attempts and keep the successful ones.
+
+    `object_seeds` > 1 spreads the attempts over that many envs, built with seeds `seed` to
+    `seed + object_seeds - 1` (each taking an equal share, its episodes seeded from its own seed).
+    robosuite draws some objects' sizes when it builds an env (Lift's cube: 2.0 to 2.2 cm a side, per
+    axis), and these envs keep them for every episode (no hard reset). So the demos of one env all
+    show one object, and an evaluation, whose env is built with its own seed, shows another: a
+    state policy reads the object's pose and does not mind, a camera policy sees a size it never saw.
 
     Episode i uses the env seed `episode_seed(seed, i)`. `noise` is the std of Gaussian noise added to
     the executed arm actions (the gripper is left clean); the *clean* action is recorded, so the data
@@ -612,6 +620,12 @@ def collect_demos(
         raise ValueError(f"noise must be >= 0, got {noise}")
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
+    if not 1 <= object_seeds <= episodes:
+        raise ValueError(f"object_seeds must be between 1 and episodes ({episodes}), got {object_seeds}")
+    if object_seeds > 1:
+        return _collect_over_envs(
+            task, episodes, seed, noise, jitter, max_steps, progress, cameras, workers, object_seeds
+        )
     t0 = time.perf_counter()
     stats = CollectStats()
     kept: list[Episode] = []
@@ -627,6 +641,53 @@ def collect_demos(
             stats.steps.append(len(episode.actions))
         if progress:
             progress(i + 1, episodes, stats.kept)
+    stats.wall_time = time.perf_counter() - t0
+    return DemoSet(episodes=kept, env_args=env_args), stats
+
+
+def _collect_over_envs(
+    task: str,
+    episodes: int,
+    seed: int,
+    noise: float,
+    jitter: float,
+    max_steps: int | None,
+    progress: Callable[[int, int, int], None] | None,
+    cameras: Cameras | None,
+    workers: int,
+    object_seeds: int,
+) -> tuple[DemoSet, CollectStats]:
+    """collect_demos over `object_seeds` envs (see there), merged in env order."""
+    t0 = time.perf_counter()
+    stats = CollectStats()
+    kept: list[Episode] = []
+    env_args: dict[str, Any] = {}
+    for k in range(object_seeds):
+        share = episodes // object_seeds + (k < episodes % object_seeds)
+        done = stats.attempted
+
+        def step(i: int, _total: int, _kept: int, done: int = done) -> None:
+            if progress:
+                progress(done + i, episodes, stats.kept + _kept)
+
+        demos, sub = collect_demos(
+            task,
+            share,
+            seed=seed + k,
+            noise=noise,
+            jitter=jitter,
+            max_steps=max_steps,
+            progress=step,
+            cameras=cameras,
+            workers=workers,
+        )
+        env_args = env_args or demos.env_args
+        kept += demos.episodes
+        stats.attempted += sub.attempted
+        stats.kept += sub.kept
+        stats.steps += sub.steps
+    for i, episode in enumerate(kept):
+        episode.name = f"demo_{i}"
     stats.wall_time = time.perf_counter() - t0
     return DemoSet(episodes=kept, env_args=env_args), stats
 

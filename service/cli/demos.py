@@ -78,6 +78,14 @@ def generate(
         help="Processes rolling out episodes, each with its own env; the file is the same whatever the "
         "number (an episode depends only on --seed and its index).",
     ),
+    object_seeds: int = typer.Option(
+        1,
+        "--object-seeds",
+        min=1,
+        help="Spread the episodes over this many envs, built with seeds --seed onwards. robosuite draws "
+        "some objects' sizes when it builds an env (Lift's cube), so one env's demos all show one object: "
+        "give camera demos several.",
+    ),
 ) -> None:
     """Run a scripted demonstrator and write the successful episodes as a robomimic HDF5 file.
 
@@ -87,7 +95,7 @@ def generate(
 
         sdp demos generate --task lift --episodes 100 --out lift.hdf5
         sdp demos generate --task can --episodes 100 --workers 2 --out can.hdf5
-        sdp demos generate --task lift --episodes 50 --cameras agentview,robot0_eye_in_hand --out lift_im84.hdf5
+        sdp demos generate --task lift --episodes 50 --cameras agentview,robot0_eye_in_hand --object-seeds 10 --out lift_im84.hdf5
     """
     import logging
     import time
@@ -135,9 +143,11 @@ def generate(
                 progress=progress,
                 cameras=cams,
                 workers=workers,
+                object_seeds=object_seeds,
             )
-        except ValueError as exc:  # e.g. a camera the env does not have
-            raise typer.BadParameter(str(exc), param_hint="--cameras") from None
+        except ValueError as exc:  # e.g. a camera the env does not have, too many object seeds
+            hint = "--object-seeds" if "object_seeds" in str(exc) else "--cameras"
+            raise typer.BadParameter(str(exc), param_hint=hint) from None
     if not demos.episodes:
         console.print(f"[red]no successful episode out of {stats.attempted}; nothing written[/red]")
         raise typer.Exit(code=1)

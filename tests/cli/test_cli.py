@@ -222,3 +222,22 @@ def test_ctrl_c_offers_to_cancel_the_job(served: Served, learned: Learned) -> No
     with Client(served.url) as client:
         job = client.job(job_id, wait=True, timeout=120)
     assert job["status"] == "cancelled"
+
+
+def test_demos_generate_spreads_episodes_over_object_seeds(tmp_path: Path) -> None:
+    """--object-seeds 2: the two demos come from two envs, so Lift's cube (sized when robosuite builds
+    an env) differs between them; more object seeds than episodes is refused, naming the option."""
+    from sdp.data.robomimic import read_demos
+    from tests.sdp.sim.test_scripted import _cube_size
+
+    out = tmp_path / "lift.hdf5"
+    res = run_cli(
+        "demos", "generate", "--task", "lift", "--episodes", "2", "--object-seeds", "2", "--out", str(out)
+    )
+    assert res.exit_code == 0, res.output
+    first, second = read_demos(out).episodes
+    assert _cube_size(first.model_file) != _cube_size(second.model_file)
+    res = run_cli(
+        "demos", "generate", "--task", "lift", "--episodes", "2", "--object-seeds", "3", "--out", str(out)
+    )
+    assert res.exit_code == 2 and "--object-seeds" in res.output and "object_seeds must be" in res.output

@@ -164,3 +164,33 @@ def test_two_processes_collect_the_same_demos_in_the_same_order():
         np.testing.assert_array_equal(a.states, b.states)
         assert a.obs.keys() == b.obs.keys() and all(np.array_equal(a.obs[k], b.obs[k]) for k in a.obs)
         assert a.model_file == b.model_file
+
+
+def _cube_size(model_xml: str) -> tuple[float, ...]:
+    import re
+
+    m = re.search(r'<geom[^>]*name="cube_g0"[^>]*>', model_xml)
+    assert m, "no cube geom in the model"
+    size = re.search(r'size="([^"]+)"', m.group(0))
+    assert size
+    return tuple(float(x) for x in size.group(1).split())
+
+
+def test_object_seeds_spread_the_demos_over_envs_with_other_cube_sizes():
+    """One env's demos all show one cube (robosuite sizes it when it builds the env), and an
+    evaluation's env, built with its own seed, another. object_seeds=k builds k envs (seeds seed ..
+    seed + k - 1): the cube varies across the demos, each group is what its own seed alone gives,
+    and the demos are renamed in order."""
+    one, _ = collect_demos("lift", 2, seed=5)
+    assert _cube_size(one.episodes[0].model_file) == _cube_size(one.episodes[1].model_file)
+    steps: list[tuple[int, int, int]] = []
+    spread, stats = collect_demos("lift", 3, seed=5, object_seeds=2, progress=lambda *a: steps.append(a))
+    sizes = [_cube_size(e.model_file) for e in spread.episodes]
+    assert [e.name for e in spread.episodes] == ["demo_0", "demo_1", "demo_2"]
+    assert sizes[0] == sizes[1] == _cube_size(one.episodes[0].model_file)  # seed 5's env: 2 episodes
+    assert sizes[2] != sizes[0]  # seed 6's env: another cube
+    alone, _ = collect_demos("lift", 1, seed=6)
+    np.testing.assert_array_equal(spread.episodes[2].actions, alone.episodes[0].actions)
+    assert (stats.attempted, stats.kept, steps[-1]) == (3, 3, (3, 3, 3))
+    with pytest.raises(ValueError, match="object_seeds"):
+        collect_demos("lift", 2, object_seeds=3)
