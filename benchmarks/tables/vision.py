@@ -10,8 +10,19 @@ from benchmarks.tables.render import cell
 from sdp.config import ModelConfig
 
 # the run's options that the command line shows when set
-FLAGS = ("demos", "width", "batch", "lr", "steps", "eval_every", "eval_episodes", "can_episodes", "only")
-DEFAULTS = {"demos": "100"}  # left out of the command line at their default
+FLAGS = (
+    "demos",
+    "object_seeds",
+    "width",
+    "batch",
+    "lr",
+    "steps",
+    "eval_every",
+    "eval_episodes",
+    "can_episodes",
+    "only",
+)
+DEFAULTS = {"demos": "100", "object_seeds": "1"}  # left out of the command line at their default
 
 
 def command(args: dict[str, str]) -> str:

@@ -74,7 +74,7 @@ def test_stages_run_with_other_options_each_get_their_own_command(tmp_path: Path
     """A resumed run may give can fewer demos and steps than lift: each stage's own options are
     kept with its phases (vision_lift.py) and the section says both."""
     common = {"width": "16", "batch": "128", "lr": "0.003", "eval_seed": "100000"}
-    lift_args = common | {"demos": "200", "steps": "6000", "only": "lift"}
+    lift_args = common | {"demos": "200", "object_seeds": "20", "steps": "6000", "only": "lift"}
     can_args = common | {"demos": "100", "steps": "3000", "can_episodes": "20"}
     train = {"steps": 6000, "samples_per_s": 400.0, "stage": "base", "train_wall_s": 1900.0}
     run = {
@@ -90,7 +90,7 @@ def test_stages_run_with_other_options_each_get_their_own_command(tmp_path: Path
     path.write_text(json.dumps(run))
     text = "\n".join(vision_section(path))
     assert "lift 6000 steps on 200 scripted demos, can 3000 steps on 100,\nrendered live" in text
-    lift_cmd = "python benchmarks/vision_lift.py --demos 200 --width 16 --batch 128 --lr 0.003 --steps 6000 --only lift"
+    lift_cmd = "python benchmarks/vision_lift.py --demos 200 --object-seeds 20 --width 16 --batch 128 --lr 0.003 --steps 6000 --only lift"
     can_cmd = (
         "python benchmarks/vision_lift.py --width 16 --batch 128 --lr 0.003 --steps 3000 --can-episodes 20"
     )
