@@ -12,6 +12,12 @@ default) shows their cube, the evaluation's shows its own. Placements and diffus
 in every arm; only the object differs.
 
 Prints a table and writes benchmarks/results/vision_object_shift.json.
+
+Measured (session 16, 2-core AMD EPYC): the lift policy of `vision_lift.py --demos 200 --width 16
+--batch 128 --lr 0.003 --steps 6000 --only lift` (demos from one env, seed 0) succeeded 0.62
+[0.48, 0.74] with the demos' own cube and 0.58 [0.44, 0.71] with the evaluation's, 44 of 50 episodes
+with the same outcome. So the cube it never saw costs it little: it is not why image lift stays
+near 0.6.
 """
 
 from __future__ import annotations
