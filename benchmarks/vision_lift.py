@@ -45,7 +45,16 @@ KEYS = [
 ]
 
 
-def render(task: str, n: int, size: int, out: Path, seed: int, object_seeds: int = 1) -> dict[str, Any]:
+def render(
+    task: str,
+    n: int,
+    size: int,
+    out: Path,
+    seed: int,
+    object_seeds: int = 1,
+    noise: float = 0.0,
+    jitter: float = 0.0,
+) -> dict[str, Any]:
     """Scripted demos of `task` with both cameras, written to `out` with its timings beside it in
     `<out>.json` (both reused when they exist: `--render TASK` may have made them in another process).
 
@@ -56,7 +65,9 @@ def render(task: str, n: int, size: int, out: Path, seed: int, object_seeds: int
         return {**(json.loads(meta.read_text()) if meta.exists() else {}), "file": str(out), "reused": True}
     t0 = time.perf_counter()
     cams = Cameras(DEFAULT_CAMERAS, size, size)
-    demos, _ = collect_demos(task, n, seed=seed, cameras=cams, object_seeds=object_seeds)
+    demos, _ = collect_demos(
+        task, n, seed=seed, noise=noise, jitter=jitter, cameras=cams, object_seeds=object_seeds
+    )
     tmp = out.with_suffix(".partial.hdf5")
     write_demos(tmp, demos)
     wall = time.perf_counter() - t0
@@ -147,6 +158,20 @@ def main() -> None:
     )
     ap.add_argument("--seed", type=int, default=0, help="the demos' seed")
     ap.add_argument(
+        "--noise",
+        type=float,
+        default=0.05,
+        help="the demonstrator's action noise (the clean action is recorded: recovery data, as in DART); "
+        "`sdp demos generate`'s default, which the state policies' demos have. Runs before this option "
+        "had none",
+    )
+    ap.add_argument(
+        "--jitter",
+        type=float,
+        default=0.5,
+        help="the demonstrator's waypoint jitter (`sdp demos generate`'s default)",
+    )
+    ap.add_argument(
         "--object-seeds",
         type=int,
         default=1,
@@ -180,7 +205,20 @@ def main() -> None:
 
     if args.render:
         t = args.render
-        print(json.dumps(render(t, args.demos, args.size, frames_file(t), args.seed, args.object_seeds)))
+        print(
+            json.dumps(
+                render(
+                    t,
+                    args.demos,
+                    args.size,
+                    frames_file(t),
+                    args.seed,
+                    args.object_seeds,
+                    args.noise,
+                    args.jitter,
+                )
+            )
+        )
         return
     out = d / "vision_lift.json"
     # Resumable: every finished phase is saved at once, and a rerun skips the phases already in the file
@@ -216,7 +254,16 @@ def main() -> None:
     def rendered(t: str) -> None:
         phase(
             ("render", t),
-            lambda: render(t, args.demos, args.size, frames_file(t), args.seed, args.object_seeds),
+            lambda: render(
+                t,
+                args.demos,
+                args.size,
+                frames_file(t),
+                args.seed,
+                args.object_seeds,
+                args.noise,
+                args.jitter,
+            ),
         )
 
     if args.only == "render":

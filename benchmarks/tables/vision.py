@@ -12,6 +12,8 @@ from sdp.config import ModelConfig
 # the run's options that the command line shows when set
 FLAGS = (
     "demos",
+    "noise",
+    "jitter",
     "object_seeds",
     "width",
     "batch",
@@ -22,11 +24,15 @@ FLAGS = (
     "can_episodes",
     "only",
 )
-DEFAULTS = {"demos": "100", "object_seeds": "1"}  # left out of the command line at their default
+# left out of the command line at their default
+DEFAULTS = {"demos": "100", "noise": "0.05", "jitter": "0.5", "object_seeds": "1"}
+# what runs recorded before an option existed ran with
+BEFORE = {"noise": "0.0", "jitter": "0.0"}
 
 
 def command(args: dict[str, str]) -> str:
     """The vision_lift.py command line that reproduces a run recorded with `args`."""
+    args = {**BEFORE, **args}
     flags = [
         f"--{k.replace('_', '-')} {args[k]}"
         for k in FLAGS

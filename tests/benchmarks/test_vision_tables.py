@@ -39,7 +39,7 @@ def test_the_section_gives_the_command_the_phases_and_the_curve(tmp_path: Path) 
     path.write_text(json.dumps(run))
     text = "\n".join(vision_section(path))
 
-    cmd = "python benchmarks/vision_lift.py --width 32 --batch 128 --lr 0.003 --steps 3000 --eval-every 1000 --eval-episodes 10"
+    cmd = "python benchmarks/vision_lift.py --noise 0.0 --jitter 0.0 --width 32 --batch 128 --lr 0.003 --steps 3000 --eval-every 1000 --eval-episodes 10"
     assert (
         f"`{cmd}` (resumable by phase; data in `paper-work/vision_lift`). Host: AMD EPYC (2 cores)." in text
     )
@@ -63,7 +63,14 @@ def test_the_command_leaves_out_unset_options_and_a_curve_size_without_a_curve()
         "eval_every": "None",
         "eval_episodes": "10",
     }
-    assert command(args) == "python benchmarks/vision_lift.py --batch 128 --steps 3000"
+    # recorded before --noise and --jitter: the demos had neither
+    assert (
+        command(args) == "python benchmarks/vision_lift.py --noise 0.0 --jitter 0.0 --batch 128 --steps 3000"
+    )
+    assert (
+        command(args | {"noise": "0.05", "jitter": "0.5"})
+        == "python benchmarks/vision_lift.py --batch 128 --steps 3000"
+    )
 
 
 def test_no_run_no_section(tmp_path: Path) -> None:
@@ -73,7 +80,14 @@ def test_no_run_no_section(tmp_path: Path) -> None:
 def test_stages_run_with_other_options_each_get_their_own_command(tmp_path: Path) -> None:
     """A resumed run may give can fewer demos and steps than lift: each stage's own options are
     kept with its phases (vision_lift.py) and the section says both."""
-    common = {"width": "16", "batch": "128", "lr": "0.003", "eval_seed": "100000"}
+    common = {
+        "width": "16",
+        "batch": "128",
+        "lr": "0.003",
+        "eval_seed": "100000",
+        "noise": "0.05",
+        "jitter": "0.5",
+    }
     lift_args = common | {"demos": "200", "object_seeds": "20", "steps": "6000", "only": "lift"}
     can_args = common | {"demos": "100", "steps": "3000", "can_episodes": "20"}
     train = {"steps": 6000, "samples_per_s": 400.0, "stage": "base", "train_wall_s": 1900.0}
