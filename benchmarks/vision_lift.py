@@ -203,22 +203,12 @@ def main() -> None:
     def frames_file(task: str) -> Path:  # the task's demos with both cameras, rendered once
         return d / f"{task}_im{args.size}.hdf5"
 
+    def render_task(t: str) -> dict[str, Any]:
+        opts = (args.seed, args.object_seeds, args.noise, args.jitter)
+        return render(t, args.demos, args.size, frames_file(t), *opts)
+
     if args.render:
-        t = args.render
-        print(
-            json.dumps(
-                render(
-                    t,
-                    args.demos,
-                    args.size,
-                    frames_file(t),
-                    args.seed,
-                    args.object_seeds,
-                    args.noise,
-                    args.jitter,
-                )
-            )
-        )
+        print(json.dumps(render_task(args.render)))
         return
     out = d / "vision_lift.json"
     # Resumable: every finished phase is saved at once, and a rerun skips the phases already in the file
@@ -252,19 +242,7 @@ def main() -> None:
         save()
 
     def rendered(t: str) -> None:
-        phase(
-            ("render", t),
-            lambda: render(
-                t,
-                args.demos,
-                args.size,
-                frames_file(t),
-                args.seed,
-                args.object_seeds,
-                args.noise,
-                args.jitter,
-            ),
-        )
+        phase(("render", t), lambda: render_task(t))
 
     if args.only == "render":
         rendered("lift")
