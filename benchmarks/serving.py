@@ -91,8 +91,7 @@ def distinct_experts(reg: Registry, task: str) -> dict[str, Any]:
     weights a step streams) and over the whole chunk (what must stay in cache between steps). A
     router that sees a larger pool spreads its tokens over more of it: P1's cost."""
     policy, _ = reg.task_policy(task)
-    body = obs_body(0)
-    obs = {k: torch.tensor(v)[None] for k, v in body["obs"].items()}
+    obs = obs_tensors(obs_body(0))
     rec = RoutingRecord()
     policy.predict_action(obs, task, generator=torch.Generator().manual_seed(0), record=rec)
     layers = len(policy.moe_layers)
@@ -152,6 +151,11 @@ def start_server(url: str, data_dir: Path, threads: int) -> tuple[subprocess.Pop
     raise RuntimeError(f"server on {base} did not start")
 
 
+def obs_tensors(body: dict[str, Any]) -> dict[str, torch.Tensor]:
+    """An /act body's observations as predict_action takes them, batch 1."""
+    return {k: torch.tensor(v)[None] for k, v in body["obs"].items()}
+
+
 def obs_body(i: int) -> dict[str, Any]:
     g = torch.Generator().manual_seed(i)
     return {"obs": {k: torch.rand(2, d, generator=g).tolist() for k, d in OBS_DIMS.items()}, "seed": i}
@@ -170,7 +174,7 @@ def latencies(
     try:
         for i in range(n):
             body = obs_body(i)
-            obs = {k: torch.tensor(v)[None] for k, v in body["obs"].items()}
+            obs = obs_tensors(body)
             reqs = {k: loadgen.encode_post(b, f"/policy/{t}/act", body) for k, (b, t) in targets.items()}
             t0 = time.perf_counter()
             policy.predict_action(obs, "t0", generator=torch.Generator().manual_seed(i))

@@ -50,8 +50,7 @@ GROUPS = ("event loop", "batchers", "alias readers", "other")
 
 def row_costs(policy: Any, reps: int) -> dict[int, float]:
     """Median ms per row of predict_action at each batch size (one thread, inference mode)."""
-    body = serving.obs_body(0)
-    one = {k: torch.tensor(v)[None] for k, v in body["obs"].items()}
+    one = serving.obs_tensors(serving.obs_body(0))
     out = {}
     with torch.inference_mode():
         for n in BATCHES:
@@ -108,6 +107,7 @@ def measure(proc: Any, base: str, requests: int, clients: int) -> dict[str, Any]
     n = requests // clients * clients
     per_req = {g: (after[g] - before[g]) / n * 1e3 for g in GROUPS}
     return {
+        "requests": n,
         "rps": run.rps,
         "client_core_ms": run.client_core_ms,
         "server_core_ms": per_req,
@@ -173,7 +173,7 @@ def main() -> None:
     client_ms = med(loaded, "client_core_ms")
     ceiling_rps = cores * 1e3 / (l_cpu + client_ms)  # every core busy with the server and its clients
     n_batches, shares = batch_shares(loaded)
-    served = len(loaded) * (args.requests // args.clients * args.clients)
+    served = sum(r["requests"] for r in loaded)
     busy = l_rps * (l_cpu + client_ms) / 1e3 / cores
 
     print(

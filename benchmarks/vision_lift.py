@@ -51,9 +51,9 @@ def render(
     size: int,
     out: Path,
     seed: int,
-    object_seeds: int = 1,
-    noise: float = 0.0,
-    jitter: float = 0.0,
+    object_seeds: int,
+    noise: float,
+    jitter: float,
 ) -> dict[str, Any]:
     """Scripted demos of `task` with both cameras, written to `out` with its timings beside it in
     `<out>.json` (both reused when they exist: `--render TASK` may have made them in another process).

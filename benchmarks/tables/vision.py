@@ -57,8 +57,8 @@ def vision_section(path: Path = RESULTS) -> list[str]:
     args = r.get("args", {})
     # each stage's own options (vision_lift.py keeps them per phase; older files: the run's)
     staged = {t: ((r.get(t) or {}).get("train") or {}).get("args") for t in ("lift", "can")}
-    runs = [a for a in dict.fromkeys(json.dumps(a, sort_keys=True) for a in staged.values() if a)]
-    if len(runs) > 1:  # lift and can ran with other options: say each stage's
+    if len({json.dumps(a, sort_keys=True) for a in staged.values() if a}) > 1:
+        # lift and can ran with other options: say each stage's
         lift_a, can_a = staged["lift"] or {}, staged["can"] or {}
         per_stage = (
             f"lift {lift_a.get('steps')} steps on {lift_a.get('demos')} scripted demos, can "
