@@ -172,6 +172,7 @@ class Client:
         adapters: bool | None = None,
         own_trunk: bool = False,
         trunk_rank: int | None = None,
+        random_crop: bool | None = None,
     ) -> dict[str, Any]:
         """Queue a learning stage for `task`. `eval_every` (steps) records the stage's success curve,
         `eval_episodes` per point, each capped at `eval_max_steps` env steps, on
@@ -183,7 +184,8 @@ class Client:
         transfer stage gets none); `own_trunk` True gives a continual stage's task its own copy of
         the trunk's attention, condition encoder, embeddings and action projections
         (sdp/denoiser.py, TaskTrunk); `trunk_rank` r > 0 a continual or transfer stage's task a
-        rank-r update of them instead (None: the stage's default; 0: none). Returns {"job_id",
+        rank-r update of them instead (None: the stage's default; 0: none). `random_crop` (camera
+        tasks): True trains on random crops, False (the server's default) on the centre window. Returns {"job_id",
         "status", ...}; with a local file
         the upload's answer is under "dataset"."""
         upload = None
@@ -215,6 +217,8 @@ class Client:
             body["own_trunk"] = True
         if trunk_rank is not None:
             body["trunk_rank"] = trunk_rank
+        if random_crop is not None:
+            body["random_crop"] = random_crop
         job = self._json("POST", f"/tasks/{_seg(task)}/learn", json=body)
         if upload is not None:
             job.setdefault("dataset", upload)

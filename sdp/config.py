@@ -13,6 +13,7 @@ CROP_FRACTION = 76 / 84  # Diffusion Policy's crop: 76x76 windows of 84x84 frame
 VISION_TEMPERATURE = (
     0.1  # TaskSpec.vision_temperature of new camera tasks (sdp.pipeline.task_spec_for): see vision.py
 )
+RANDOM_CROP = False  # TaskSpec.random_crop of new camera tasks (sdp.pipeline.task_spec_for): see vision.py
 
 
 def _from_dict(cls: Any, data: dict[str, Any]) -> Any:
@@ -37,10 +38,13 @@ class TaskSpec:
     action_names: list[str] | None = None  # one name per action dimension (None: unnamed)
     cameras: list[str] = field(default_factory=list)  # camera keys (`agentview_image`), uint8 H x W x 3
     image_size: tuple[int, int] = (84, 84)  # (H, W) of every camera's frames
-    crop_size: tuple[int, int] | None = None  # (h, w) crop: random in training, centre acting; None: 76/84
+    crop_size: tuple[int, int] | None = None  # (h, w) crop, centre acting (see random_crop); None: 76/84
     # spatial softmax temperature of the task's cameras (sdp/vision.py): keypoint maps / T. 1.0 is
     # robomimic's and what tasks saved before this field ran; new camera tasks get VISION_TEMPERATURE
     vision_temperature: float = 1.0
+    # training sees random crop_size windows (True: Diffusion Policy's augmentation, and what tasks
+    # saved before this field ran) or the centre window it acts on; new camera tasks get RANDOM_CROP
+    random_crop: bool = True
 
     def __post_init__(self) -> None:
         if not TASK_NAME_RE.match(self.name):

@@ -12,7 +12,7 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 from sdp.artifacts import StageOutputs, export_stage
-from sdp.config import VISION_TEMPERATURE, ModelConfig, TaskSpec, TrainConfig
+from sdp.config import RANDOM_CROP, VISION_TEMPERATURE, ModelConfig, TaskSpec, TrainConfig
 from sdp.data.dataset import WindowDataset, split_episodes
 from sdp.data.types import DEFAULT_OBS_KEYS, DatasetError, DemoSet, canonical_obs_key, is_image_key
 from sdp.normalizer import Normalizer
@@ -137,7 +137,12 @@ def task_spec_for(
         )
     env = env or demos.env_args.get("env_name") or None
     extra = (
-        {"cameras": cameras, "image_size": sizes.pop(), "vision_temperature": VISION_TEMPERATURE}
+        {
+            "cameras": cameras,
+            "image_size": sizes.pop(),
+            "vision_temperature": VISION_TEMPERATURE,
+            "random_crop": RANDOM_CROP,
+        }
         if cameras
         else {}
     )
@@ -179,6 +184,7 @@ def run_stage(
     norm_adapters: bool | None = None,
     ffn_adapter: int | None = None,
     vision_temperature: float | None = None,
+    random_crop: bool | None = None,
     n_new_experts: int | None = None,
     own_trunk: bool = False,
     trunk_rank: int | None = None,
@@ -239,6 +245,8 @@ def run_stage(
         spec.ffn_adapter = default_ffn if ffn_adapter is None else ffn_adapter
         if spec.cameras and vision_temperature is not None:
             spec.vision_temperature = vision_temperature
+        if spec.cameras and random_crop is not None:
+            spec.random_crop = bool(random_crop)
         tr, va, norm = prepare(spec, d, policy.cfg, train_cfg.val_fraction, train_cfg.seed)
         specs.append(spec)
         train_sets[name], norms[name] = tr, norm

@@ -1,7 +1,8 @@
 """Vision encoders: a task's camera frames -> keypoint features, concatenated with its low-dim keys.
 
-Each camera's uint8 (H, W, 3) frames are cropped (a random crop per frame in training, the centre
-crop at inference, as Diffusion Policy's CropRandomizer), scaled to [0, 1], and go through a conv
+Each camera's uint8 (H, W, 3) frames are cropped (the centre window, in training and at inference;
+tasks with `TaskSpec.random_crop` train on a random window per frame, as Diffusion Policy's
+CropRandomizer), scaled to [0, 1], and go through a conv
 trunk with GroupNorm (no BatchNorm: its running statistics would drift with the batch, and EMA
 weights would not match them) and a spatial softmax (robomimic's SpatialSoftmax): per keypoint
 channel, the expected (x, y) of its softmax over the image, in [-1, 1], at the task's temperature
@@ -16,6 +17,18 @@ another demo's or with zeros changed its actions by < 1e-5, and it succeeded 0.4
 proprioception alone gets. At T = 0.1 (the default for new camera tasks, `sdp.config.
 VISION_TEMPERATURE`) the features spread 30x more and the same short stage relies on its frames
 (`benchmarks/vision_probe.py`). Tasks saved before the field existed keep 1.0.
+
+Random crops (session 17): with them, an image lift policy (200 demos, 3000 steps) learnt to ignore
+its agentview camera. Its trunk's last maps became constant over the image (spatial std 1e-4, against
+0.018 trained on centre windows), so every frame gave the same features, and replacing a demo's frames
+with another demo's changed none of its actions. Its grasps closed 2-5 cm from the cube, uncorrelated
+with where the cube was, and it lifted 0.40-0.60 in 50 episodes. The cube moves ±3 cm, a few agentview
+pixels, while a 76-of-84 crop moves the whole image by up to ±4 pixels: in training the crop's shift
+drowns the cube's, and the cheapest fit is to drop the camera. Trained on the centre window, the same
+policy lifts 1.00 (`benchmarks/vision_lift.py`, docs/results.md). New camera tasks therefore train on
+the centre window (`sdp.config.RANDOM_CROP`); the learn call's `random_crop` brings the augmentation
+back (longer training and larger encoders, as in Diffusion Policy, may still want it). Tasks saved
+before the field existed keep random crops.
 
 Trunks (`ModelConfig.vision_encoder`):
 - "cnn" (default): three 3x3 convs (w, 2w, 2w channels, each of stride 2), in the spirit of
@@ -170,8 +183,8 @@ def crop(frames: Tensor, size: tuple[int, int], random: bool) -> Tensor:
 class TaskVision(nn.Module):
     """One task's cameras: crop, encode (its own encoder per camera, or the shared one), concatenate.
 
-    Random crops need both `self.training` and gradients: a policy in train mode that is asked for
-    actions (under no_grad or inference_mode) still sees the centre crop.
+    Random crops need `TaskSpec.random_crop`, `self.training` and gradients: a policy in train mode
+    that is asked for actions (under no_grad or inference_mode) still sees the centre crop.
     """
 
     def __init__(self, spec: TaskSpec, cfg: ModelConfig):
@@ -180,6 +193,7 @@ class TaskVision(nn.Module):
         self.crop_size: tuple[int, int] = tuple(spec.crop_size or spec.image_size)  # type: ignore[assignment]
         self.feature_dim = len(self.keys) * 2 * cfg.vision_keypoints
         self.temperature = float(spec.vision_temperature)
+        self.random_crop = bool(spec.random_crop)
         # per camera, in spec.cameras order (indexed: camera keys may hold dots, ModuleDict names may not)
         self.encoders = (
             nn.ModuleList() if cfg.vision_shared else nn.ModuleList(CameraEncoder(cfg) for _ in self.keys)
@@ -187,7 +201,7 @@ class TaskVision(nn.Module):
 
     def forward(self, images: dict[str, Tensor], shared: CameraEncoder | None = None) -> Tensor:
         """images {key: (B, To, H, W, 3) uint8} -> (B, To, n_cameras * 2K)."""
-        random = self.training and torch.is_grad_enabled()
+        random = self.random_crop and self.training and torch.is_grad_enabled()
         feats = []
         for i, key in enumerate(self.keys):
             frames = images[key]

@@ -171,6 +171,15 @@ class LearnRequest(Request):
         "none. 422 for r > 0 on a base stage, or with own_trunk true (a full copy).",
         examples=[2],
     )
+    random_crop: bool | None = Field(
+        default=None,
+        description="Camera tasks: true trains on random crops of each frame (Diffusion Policy's augmentation, "
+        "76x76 windows of 84x84 frames); false on the centre window the task acts on. Null: false, the "
+        "default since image lift measured 1.00 with centre windows against about 0.6 with random ones, "
+        "whose shifts made the agentview encoder collapse to constant features (docs/results.md). 422 "
+        "when obs_keys name no camera.",
+        examples=[False],
+    )
     evaluate_episodes: int | None = Field(
         default=None,
         ge=0,

@@ -114,7 +114,7 @@ def learn(
     422: an `obs_keys` entry the dataset lacks (named), bad bounds, `eval_every` /
     `evaluate_episodes` for a task with no simulator, `new_experts` or `own_trunk` for a stage that
     is not continual, `adapters` or a positive `trunk_rank` for a base stage, or both `own_trunk` and
-    `trunk_rank`. 409: continual/transfer with no experts yet, or
+    `trunk_rank`, `random_crop` for a task with no camera. 409: continual/transfer with no experts yet, or
     a stage for this task already queued or running. A dataset whose actions have another dimension
     than the registry's trunk makes a task with its own action projections."""
     if not TASK_NAME_RE.match(name):
@@ -139,6 +139,8 @@ def learn(
     sizes = {tuple(dataset.image_shapes[k][:2]) for k in keys if k in dataset.image_shapes}
     if len(sizes) > 1:  # a task's cameras share one frame size (sdp.config.TaskSpec.image_size)
         raise ApiError(422, f"the cameras in obs_keys have different frame sizes {sorted(sizes)}", "obs_keys")
+    if body.random_crop is not None and not sizes:
+        raise ApiError(422, "random_crop: obs_keys name no camera; it applies to camera tasks", "random_crop")
     mode = registry.resolve_mode(body.mode)
     if body.adapters is not None and mode == "base":
         raise ApiError(422, "adapters: a base stage trains every parameter; it takes no adapters", "adapters")
@@ -189,6 +191,7 @@ def learn(
         "adapters": body.adapters,
         "own_trunk": bool(body.own_trunk),
         "trunk_rank": body.trunk_rank,
+        "random_crop": body.random_crop,
         "evaluate_episodes": body.evaluate_episodes,
         "eval_every": body.eval_every,
         "eval_episodes": body.eval_episodes,

@@ -141,6 +141,16 @@ def learn(
             "0: none. Default: the stage's own.",
         ),
     ] = None,
+    random_crop: Annotated[
+        bool | None,
+        typer.Option(
+            "--random-crop/--no-random-crop",
+            show_default=False,
+            help="Camera tasks: train on random 76x76 crops of the 84x84 frames (Diffusion Policy's "
+            "augmentation), or on the centre window the task acts on. Default: the centre window (image "
+            "lift 1.00 against about 0.6 with random crops, docs/results.md).",
+        ),
+    ] = None,
     no_wait: Annotated[
         bool, typer.Option("--no-wait", help="Queue the job, print its id, and return at once.")
     ] = False,
@@ -171,6 +181,7 @@ def learn(
             adapters=adapters,
             own_trunk=own_trunk,
             trunk_rank=trunk_rank,
+            random_crop=random_crop,
         )
         up = job.get("dataset")
         if isinstance(up, dict):

@@ -10,7 +10,7 @@ import torch
 
 from sdp.artifacts import Artifact, ArtifactIntegrityError, build_policy, export_stage, golden_tensors, load
 from sdp.bundle import load_bundle, write_bundle
-from sdp.config import VISION_TEMPERATURE, ModelConfig, TaskSpec, TrainConfig
+from sdp.config import RANDOM_CROP, VISION_TEMPERATURE, ModelConfig, TaskSpec, TrainConfig
 from sdp.data.dataset import WindowDataset
 from sdp.data.robomimic import read_demos, write_demos
 from sdp.data.synthetic import synthetic_image_demos
@@ -108,6 +108,26 @@ def test_crops_random_in_training_centre_when_acting() -> None:
     vis.eval()
     want = vis.encoders[0](images[CAMS[0]].flatten(0, 1)[:, 2:30, 2:30]).view(4, 2, -1)
     assert torch.equal(vis(images), want)
+
+
+def test_a_task_without_random_crops_trains_on_the_centre_window() -> None:
+    old = TaskSpec("a", {}, cameras=CAMS[:1], image_size=(32, 32)).to_dict()
+    del old["random_crop"]  # a spec saved before the field existed trained on random crops
+    assert TaskSpec.from_dict(old).random_crop is True
+    demos = synthetic_image_demos(n_episodes=2, length=8, size=32, cameras=tuple(CAMS[:1]), seed=0)
+    new = task_spec_for("c", demos, ["robot0_gripper_qpos", CAMS[0]])
+    assert new.random_crop is RANDOM_CROP is False  # a new camera task gets the default
+
+    cfg = ModelConfig(vision_width=8, vision_keypoints=4)
+    spec = TaskSpec("a", {}, cameras=CAMS[:1], image_size=(32, 32), crop_size=(28, 28), random_crop=False)
+    vis = TaskVision(spec, cfg).train()
+    images = {CAMS[0]: frames(4)}
+    torch.manual_seed(0)
+    with torch.enable_grad():  # training: gradients on, and still the centre window every time
+        got = vis(images)
+        assert got.requires_grad
+        want = vis.encoders[0](images[CAMS[0]].flatten(0, 1)[:, 2:30, 2:30]).view(4, 2, -1)
+    assert torch.equal(got, want)
 
 
 @pytest.mark.parametrize("kind", ["cnn", "resnet18"])
@@ -283,11 +303,15 @@ def test_artifacts_and_bundle_round_trip(vis_cfg: ModelConfig, tmp_path) -> None
     assert spec.obs_keys == ["robot0_gripper_qpos"]
     assert any(k.startswith("vision.encoders.0.trunk.") for k in load(rec.artifacts.obs_encoder))
 
-    cont = run_stage(policy, "continual", {"can": demos}, FAST, obs_keys={"can": IMAGE_KEYS})
+    cont = run_stage(
+        policy, "continual", {"can": demos}, FAST, obs_keys={"can": IMAGE_KEYS}, random_crop=True
+    )
     experts = base.outputs.experts + cont.outputs.experts
-    for stage in (base, cont):
+    for stage, randomly in ((base, RANDOM_CROP), (cont, True)):
         r = stage.outputs.tasks[0]
         alone = build_policy(vis_cfg, base.outputs.trunk, experts, [r.artifacts])
+        assert r.artifacts.spec.random_crop is randomly  # the stage's choice, saved with the task
+        assert alone.denoiser.obs_encoders[r.artifacts.spec.name].vision.random_crop is randomly
         obs, actions = golden_tensors(r.golden)
         assert obs[CAMS[0]].dtype == torch.uint8
         got = alone.predict_action(obs, r.artifacts.spec.name, generator=torch.Generator().manual_seed(1234))

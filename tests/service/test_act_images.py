@@ -216,7 +216,14 @@ def test_image_datasets_list_their_cameras_and_learn_takes_them(
     learn = {"dataset": info["id"], "obs_keys": ["robot0_gripper_qpos", *CAMS], "steps": 5}
     r = client.post("/tasks/cam/learn", json=learn)
     assert r.status_code == 202, r.text
-    assert registry.get_job(r.json()["job_id"]).params["obs_keys"] == ["robot0_gripper_qpos", *CAMS]
+    params = registry.get_job(r.json()["job_id"]).params
+    assert params["obs_keys"] == ["robot0_gripper_qpos", *CAMS]
+    assert params["random_crop"] is None  # the library's default for new camera tasks (centre windows)
+    r = client.post(
+        "/tasks/cam4/learn", json={**learn, "obs_keys": ["robot0_gripper_qpos"], "random_crop": True}
+    )
+    assert r.status_code == 422 and r.json()["field"] == "random_crop"
+    assert "no camera" in r.json()["detail"]
     r = client.post(
         "/tasks/cam2/learn", json={**learn, "obs_keys": ["robot0_gripper_qpos", "sideview_image"]}
     )

@@ -213,6 +213,8 @@ LEARN_ERRORS = [
     ({"dataset": "SHA", "trunk_rank": 2}, 422, "trunk_rank"),  # a base stage
     ({"dataset": "SHA", "trunk_rank": -1}, 422, "trunk_rank"),
     ({"dataset": "SHA", "trunk_rank": 65}, 422, "trunk_rank"),
+    ({"dataset": "SHA", "random_crop": True}, 422, "random_crop"),  # a state-only task
+    ({"dataset": "SHA", "random_crop": "maybe"}, 422, "random_crop"),
     ({"dataset": "SHA", "stpes": 10}, 422, "stpes"),
     ({}, 422, "dataset"),
 ]
