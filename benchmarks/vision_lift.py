@@ -83,10 +83,11 @@ def render(
     return rec
 
 
-def learn(client: Any, task: str, dataset: Path, steps: int, curve: dict[str, Any]) -> dict[str, Any]:
-    """`curve`: the learn call's eval_every / eval_episodes / eval_seed (empty: no curve)."""
+def learn(client: Any, task: str, dataset: Path, steps: int, opts: dict[str, Any]) -> dict[str, Any]:
+    """`opts`: more of the learn call's options (the curve's eval_every / eval_episodes / eval_seed,
+    random_crop)."""
     t0 = time.perf_counter()
-    job = wait_job(client, client.learn(task, dataset, steps=steps, obs_keys=KEYS, **curve), f"learn {task}")
+    job = wait_job(client, client.learn(task, dataset, steps=steps, obs_keys=KEYS, **opts), f"learn {task}")
     res = job.get("result") or {}
     keep = (
         "stage",
@@ -137,10 +138,23 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=84, help="camera frames are size x size")
     ap.add_argument("--encoder", default="cnn", choices=["cnn", "resnet18"])
     ap.add_argument(
+        "--obs-steps",
+        type=int,
+        default=ModelConfig().n_obs_steps,
+        help="frames of observation history the policy sees (ModelConfig.n_obs_steps)",
+    )
+    ap.add_argument(
         "--width",
         type=int,
         default=ModelConfig().vision_width,
         help="channels of the cnn's first conv (default: ModelConfig's)",
+    )
+    ap.add_argument(
+        "--random-crop",
+        action="store_true",
+        default=None,
+        help="train on random 76x76 crops (the learn call's random_crop; runs before session 17 all did). "
+        "Default: the server's, the centre window",
     )
     ap.add_argument("--batch", type=int, default=256)
     ap.add_argument(
@@ -248,7 +262,7 @@ def main() -> None:
         rendered("lift")
         rendered("can")
         return
-    model = {"vision_encoder": args.encoder, "vision_width": args.width}
+    model = {"vision_encoder": args.encoder, "vision_width": args.width, "n_obs_steps": args.obs_steps}
     env = {
         "SDP_MODEL_CONFIG": json.dumps(model),
         "SDP_TRAIN_CONFIG": json.dumps({"batch_size": args.batch, "lr": args.lr}),
@@ -258,6 +272,8 @@ def main() -> None:
         if args.eval_every
         else {}
     )
+    if args.random_crop:
+        curve["random_crop"] = True
     ev = lambda t, n=args.episodes: lambda: evaluated(client, t, n, args.eval_seed, args.max_steps)  # noqa: E731
     with Service(d / "service", env) as client:
         rendered("lift")

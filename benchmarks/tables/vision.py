@@ -15,6 +15,8 @@ FLAGS = (
     "noise",
     "jitter",
     "object_seeds",
+    "obs_steps",
+    "random_crop",
     "width",
     "batch",
     "lr",
@@ -25,16 +27,17 @@ FLAGS = (
     "only",
 )
 # left out of the command line at their default
-DEFAULTS = {"demos": "100", "noise": "0.05", "jitter": "0.5", "object_seeds": "1"}
+DEFAULTS = {"demos": "100", "noise": "0.05", "jitter": "0.5", "object_seeds": "1", "obs_steps": "2"}
 # what runs recorded before an option existed ran with
-BEFORE = {"noise": "0.0", "jitter": "0.0"}
+BEFORE = {"noise": "0.0", "jitter": "0.0", "random_crop": "True"}
+SWITCHES = {"random_crop"}  # options without a value: given (True) or not
 
 
 def command(args: dict[str, str]) -> str:
     """The vision_lift.py command line that reproduces a run recorded with `args`."""
     args = {**BEFORE, **args}
     flags = [
-        f"--{k.replace('_', '-')} {args[k]}"
+        f"--{k.replace('_', '-')}" + ("" if k in SWITCHES else f" {args[k]}")
         for k in FLAGS
         if args.get(k) not in (None, "None", DEFAULTS.get(k))
         and (k != "eval_episodes" or args.get("eval_every") not in (None, "None"))
@@ -70,11 +73,17 @@ def vision_section(path: Path = RESULTS) -> list[str]:
         args = staged["lift"] or args
         per_stage = f"{args.get('steps')} steps per stage, {args.get('demos')} scripted demos per task,"
         cmd = f"`{command(args)}`"
+    randomly = {**BEFORE, **args}.get("random_crop") == "True"
+    crops = (
+        "random 76×76 crops in training, the centre crop acting"
+        if randomly
+        else "the centre 76×76 window in training and acting"
+    )
     out = [
         "## Camera observations: lift, then can, from images (issue 15)",
         "",
         "Through the service (`sdp serve`, learn and evaluate jobs). The tasks observe `agentview_image` and",
-        "`robot0_eye_in_hand_image` (84×84, random 76×76 crops in training, the centre crop acting) and",
+        f"`robot0_eye_in_hand_image` (84×84, {crops}) and",
         "the proprioception `robot0_eef_pos`, `robot0_eef_quat`, `robot0_gripper_qpos`: no object state.",
         f"Each camera goes through the task's own small CNN (GroupNorm, spatial softmax at temperature "
         f"{r.get('vision_temperature', 1.0)}; first conv {args.get('width') if args.get('width') not in (None, 'None') else ModelConfig().vision_width}",

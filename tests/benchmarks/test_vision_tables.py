@@ -39,11 +39,13 @@ def test_the_section_gives_the_command_the_phases_and_the_curve(tmp_path: Path) 
     path.write_text(json.dumps(run))
     text = "\n".join(vision_section(path))
 
-    cmd = "python benchmarks/vision_lift.py --noise 0.0 --jitter 0.0 --width 32 --batch 128 --lr 0.003 --steps 3000 --eval-every 1000 --eval-episodes 10"
+    # recorded before --random-crop: it trained on random crops
+    cmd = "python benchmarks/vision_lift.py --noise 0.0 --jitter 0.0 --random-crop --width 32 --batch 128 --lr 0.003 --steps 3000 --eval-every 1000 --eval-episodes 10"
     assert (
         f"`{cmd}` (resumable by phase; data in `paper-work/vision_lift`). Host: AMD EPYC (2 cores)." in text
     )
     assert "temperature 0.1; first conv 32" in text
+    assert "(84×84, random 76×76 crops in training, the centre crop acting)" in text
     assert "| train lift | 43.3 min | 3000 steps at 150.0 samples/s, base stage |" in text
     assert (
         "lift's success while it trained (10 episodes a point): 0.30 at 1000, 0.60 at 2000, 0.80 at 3000."
@@ -65,11 +67,15 @@ def test_the_command_leaves_out_unset_options_and_a_curve_size_without_a_curve()
     }
     # recorded before --noise and --jitter: the demos had neither
     assert (
-        command(args) == "python benchmarks/vision_lift.py --noise 0.0 --jitter 0.0 --batch 128 --steps 3000"
+        command(args)
+        == "python benchmarks/vision_lift.py --noise 0.0 --jitter 0.0 --random-crop --batch 128 --steps 3000"
     )
     assert (
-        command(args | {"noise": "0.05", "jitter": "0.5"})
+        command(args | {"noise": "0.05", "jitter": "0.5", "random_crop": "None"})
         == "python benchmarks/vision_lift.py --batch 128 --steps 3000"
+    )
+    assert command(args | {"obs_steps": "1", "random_crop": "True"}).endswith(
+        "--jitter 0.0 --obs-steps 1 --random-crop --batch 128 --steps 3000"
     )
 
 
@@ -104,9 +110,7 @@ def test_stages_run_with_other_options_each_get_their_own_command(tmp_path: Path
     path.write_text(json.dumps(run))
     text = "\n".join(vision_section(path))
     assert "lift 6000 steps on 200 scripted demos, can 3000 steps on 100,\nrendered live" in text
-    lift_cmd = "python benchmarks/vision_lift.py --demos 200 --object-seeds 20 --width 16 --batch 128 --lr 0.003 --steps 6000 --only lift"
-    can_cmd = (
-        "python benchmarks/vision_lift.py --width 16 --batch 128 --lr 0.003 --steps 3000 --can-episodes 20"
-    )
+    lift_cmd = "python benchmarks/vision_lift.py --demos 200 --object-seeds 20 --random-crop --width 16 --batch 128 --lr 0.003 --steps 6000 --only lift"
+    can_cmd = "python benchmarks/vision_lift.py --random-crop --width 16 --batch 128 --lr 0.003 --steps 3000 --can-episodes 20"
     assert f"Command: `{lift_cmd}`, then `{can_cmd}` (resumable by phase" in text
     assert "| train can | 31.7 min | 3000 steps at 400.0 samples/s, continual stage |" in text
