@@ -150,6 +150,13 @@ def main() -> None:
         help="channels of the cnn's first conv (default: ModelConfig's)",
     )
     ap.add_argument(
+        "--shared-encoder",
+        action="store_true",
+        default=None,
+        help="one camera encoder for every task and camera (ModelConfig.vision_shared): lift's base stage "
+        "trains it, can's stage finds it frozen. Default: each task owns one encoder per camera",
+    )
+    ap.add_argument(
         "--random-crop",
         action="store_true",
         default=None,
@@ -210,6 +217,12 @@ def main() -> None:
         "main run to have can's frames ready when lift is done",
     )
     ap.add_argument("--data-dir", type=Path, default=ROOT / "paper-work" / "vision_lift")
+    ap.add_argument(
+        "--results",
+        type=Path,
+        default=ROOT / "benchmarks" / "results" / "vision_lift.json",
+        help="where the copy of the run's record goes (docs/results.md's camera section reads the default)",
+    )
     args = ap.parse_args()
     d = args.data_dir
     d.mkdir(parents=True, exist_ok=True)
@@ -244,7 +257,7 @@ def main() -> None:
     )
 
     def save() -> None:  # the run's record and its copy in benchmarks/results, after every phase
-        for f in (out, ROOT / "benchmarks" / "results" / "vision_lift.json"):
+        for f in (out, args.results):
             f.write_text(json.dumps(report, indent=2))
 
     def phase(path: tuple[str, str], fn: Any) -> None:
@@ -263,6 +276,8 @@ def main() -> None:
         rendered("can")
         return
     model = {"vision_encoder": args.encoder, "vision_width": args.width, "n_obs_steps": args.obs_steps}
+    if args.shared_encoder:
+        model["vision_shared"] = True
     env = {
         "SDP_MODEL_CONFIG": json.dumps(model),
         "SDP_TRAIN_CONFIG": json.dumps({"batch_size": args.batch, "lr": args.lr}),

@@ -24,13 +24,14 @@ FLAGS = (
     "eval_every",
     "eval_episodes",
     "can_episodes",
+    "shared_encoder",
     "only",
 )
 # left out of the command line at their default
 DEFAULTS = {"demos": "100", "noise": "0.05", "jitter": "0.5", "object_seeds": "1", "obs_steps": "2"}
 # what runs recorded before an option existed ran with
 BEFORE = {"noise": "0.0", "jitter": "0.0", "random_crop": "True"}
-SWITCHES = {"random_crop"}  # options without a value: given (True) or not
+SWITCHES = {"random_crop", "shared_encoder"}  # options without a value: given (True) or not
 
 
 def command(args: dict[str, str]) -> str:
@@ -46,14 +47,49 @@ def command(args: dict[str, str]) -> str:
 
 
 RESULTS = Path(__file__).resolve().parents[1] / "results" / "vision_lift.json"  # what that command writes
+# the same chain with one encoder for every task (vision_lift.py --shared-encoder --results ...)
+SHARED = RESULTS.with_name("vision_lift_shared.json")
 
 
 def _minutes(s: float | None) -> str:
     return "—" if s is None else f"{s / 60:.1f} min"
 
 
-def vision_section(path: Path = RESULTS) -> list[str]:
-    """Markdown lines for the run recorded at `path` (what it holds so far), or none without one."""
+def _stage(r: dict[str, Any], task: str) -> str:
+    """'trainable of total (share), success' of one stage of a run."""
+    tr = (r.get(task) or {}).get("train") or {}
+    p = tr.get("params") or {}
+    share = (
+        f"{p['trainable']:,} of {p['total']:,} ({p['trainable'] / p['total']:.1%})" if p.get("total") else "—"
+    )
+    return f"{share} | {cell((r.get(task) or {}).get('evaluate'))}"
+
+
+def ownership_section(own: dict[str, Any], shared: dict[str, Any]) -> list[str]:
+    """Issue 15's two ways of keeping older tasks' cameras unchanged, side by side: each task owns
+    its encoders, or one encoder is trained at the base stage and frozen after it."""
+    after = lambda r: cell((r.get("lift_after_can") or {}).get("evaluate"))  # noqa: E731
+    rows = [
+        "| Encoders | lift: trainable | lift | can: trainable | can | lift after can |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, r in (("own per task (default)", own), ("one shared, frozen after lift", shared)):
+        rows.append(f"| {name} | {_stage(r, 'lift')} | {_stage(r, 'can')} | {after(r)} |")
+    cmd = command(((shared.get("can") or {}).get("train") or {}).get("args") or shared.get("args", {}))
+    return [
+        "",
+        "Who owns the camera encoders. With `--shared-encoder` (`ModelConfig.vision_shared`) one encoder",
+        "serves both tasks' cameras: lift's base stage trains it and can's stage finds it frozen, so can",
+        f"trains only its linear map from lift's features. Same demos and steps; command `{cmd}`",
+        "(after the same with `--only lift --demos 200 --object-seeds 20`).",
+        "",
+        *rows,
+    ]
+
+
+def vision_section(path: Path = RESULTS, shared: Path = SHARED) -> list[str]:
+    """Markdown lines for the run recorded at `path` (what it holds so far), or none without one;
+    with the shared-encoder run at `shared` beside it once both have their can stage."""
     if not path.exists():
         return []
     r: dict[str, Any] = json.loads(path.read_text())
@@ -139,6 +175,10 @@ def vision_section(path: Path = RESULTS) -> list[str]:
             out.append(
                 f"\n{task}'s success while it trained ({curve[0]['episodes']} episodes a point): {pts}."
             )
+    if shared.exists() and r.get("can"):
+        other = json.loads(shared.read_text())
+        if other.get("can"):
+            out += ownership_section(r, other)
     notes = [f"- {n}" for n in r.get("notes", [])]
     out += ["", *notes] if notes else []
     return [*out, ""]

@@ -114,3 +114,35 @@ def test_stages_run_with_other_options_each_get_their_own_command(tmp_path: Path
     can_cmd = "python benchmarks/vision_lift.py --random-crop --width 16 --batch 128 --lr 0.003 --steps 3000 --can-episodes 20"
     assert f"Command: `{lift_cmd}`, then `{can_cmd}` (resumable by phase" in text
     assert "| train can | 31.7 min | 3000 steps at 400.0 samples/s, continual stage |" in text
+
+
+def test_a_shared_encoder_run_beside_the_main_one_gets_the_ownership_table(tmp_path: Path) -> None:
+    def chain(trainable_can: int, can_k: int, args: dict) -> dict:
+        params = lambda t, n: {"trainable": t, "total": n, "active": 1}  # noqa: E731
+        return {
+            "args": args,
+            "lift": {"train": {"params": params(100, 100)}, "evaluate": _eval(50)},
+            "can": {"train": {"params": params(trainable_can, 200), "args": args}, "evaluate": _eval(can_k)},
+            "lift_after_can": {"evaluate": _eval(50)},
+        }
+
+    main, shared = tmp_path / "vision_lift.json", tmp_path / "vision_lift_shared.json"
+    main.write_text(json.dumps(chain(60, 39, {"steps": "3000", "random_crop": "None"})))
+    text = "\n".join(vision_section(main, shared))
+    assert "Who owns" not in text  # no shared run yet
+    shared_args = {
+        "steps": "3000",
+        "random_crop": "None",
+        "shared_encoder": "True",
+        "noise": "0.05",
+        "jitter": "0.5",
+    }
+    shared.write_text(json.dumps(chain(50, 30, shared_args)))
+    text = "\n".join(vision_section(main, shared))
+    assert (
+        "| own per task (default) | 100 of 100 (100.0%) | 1.00 [0.50, 0.90] n=50 | 60 of 200 (30.0%) |"
+        in text
+    )
+    assert "| one shared, frozen after lift | 100 of 100 (100.0%) |" in text
+    assert "| 50 of 200 (25.0%) | 0.60 [0.50, 0.90] n=50 |" in text
+    assert "`python benchmarks/vision_lift.py --steps 3000 --shared-encoder`" in text
