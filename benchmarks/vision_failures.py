@@ -17,7 +17,14 @@ episode it reports:
   the fingers: it never rose 1 cm); `dropped` (it rose at least 1 cm, then not to success); `slow`
   (it was rising when the step cap came).
 
-Prints the outcome counts and the failed episodes' rows, and writes the JSON.
+Over the episodes, `close_follows_object_slope` fits where the gripper first closed against where the
+object lay, per axis: 1 follows the object, 0 is a blind policy.
+
+Prints the outcome counts and every episode's row, and writes the JSON.
+
+Measured (session 17, lift from cameras, 200 demos, 3000 steps, episodes 0-19 of seed 100000):
+trained on random 76-of-84 crops, 4/20, 16 grasps closed beside the cube (2.75 cm from it on
+average), slopes 0.13 and 0.19; on the centre window, 20/20, 0.35 cm, slopes 0.94 and 0.94.
 """
 
 from __future__ import annotations
@@ -104,6 +111,16 @@ def classify(calls: list[dict[str, Any]], success: bool, steps: int, max_steps: 
     return row
 
 
+def follow_slopes(rows: list[dict[str, Any]]) -> list[float] | None:
+    """Per axis (x, y), the least-squares slope of where the gripper first closed against where the
+    object lay: 1 follows the object, 0 goes to the same place wherever it is (a blind policy)."""
+    pts = [(r["object_xy_cm"], r["close_eef_xy_cm"]) for r in rows if "close_eef_xy_cm" in r]
+    if len(pts) < 3:
+        return None
+    obj, eef = np.array([p[0] for p in pts]), np.array([p[1] for p in pts])
+    return [round(float(np.polyfit(obj[:, j], eef[:, j], 1)[0]), 3) for j in range(2)]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data-dir", type=Path, default=ROOT / "paper-work" / "vision_lift")
@@ -144,6 +161,8 @@ def main() -> None:
     print("\n| " + " | ".join(cols) + " |\n|" + "---|" * len(cols))
     for r in rows:
         print("| " + " | ".join(str(r.get(c, "")) for c in cols) + " |")
+    slopes = follow_slopes(rows)
+    print(f"\nclosing point against the object's position, slope per axis (1: follows it): {slopes}")
     ok = [r for r in rows if r["success"] and "close_xy_cm" in r]
     if ok:
         print(f"\nsuccesses' mean close_xy_cm: {np.mean([r['close_xy_cm'] for r in ok]):.2f}")
@@ -154,6 +173,7 @@ def main() -> None:
         "eval_seed": args.eval_seed,
         "success_rate": res.success_rate,
         "outcomes": counts,
+        "close_follows_object_slope": slopes,
         "episodes": rows,
         "cpu": f"{cpu_model()} ({os.cpu_count()} cores)",
     }

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from benchmarks.vision_failures import classify
+from benchmarks.vision_failures import classify, follow_slopes
 
 CUBE = np.array([0.0, 0.0, 0.82])
 
@@ -35,3 +35,12 @@ def test_never_closing_rising_then_falling_and_success() -> None:
     assert slow["outcome"] == "slow"
     ok = classify(calls(path, [-1, 1, 1], [0, 0.0, 0.05]), success=True, steps=90, max_steps=200)
     assert ok["outcome"] == "success"
+
+
+def test_the_follow_slope_tells_a_blind_policy_from_one_that_sees() -> None:
+    objects = [[-2.0, 1.0], [0.0, -1.0], [2.0, 2.0], [1.0, 0.0]]
+    seeing = [{"object_xy_cm": o, "close_eef_xy_cm": [o[0] + 0.1, o[1] - 0.1]} for o in objects]
+    blind = [{"object_xy_cm": o, "close_eef_xy_cm": [0.5, -0.5]} for o in objects]
+    assert follow_slopes(seeing) == [1.0, 1.0]
+    assert follow_slopes(blind) == [0.0, 0.0]
+    assert follow_slopes(seeing[:2]) is None  # too few closes to fit
