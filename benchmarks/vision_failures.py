@@ -34,6 +34,7 @@ import json
 import os
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -96,8 +97,11 @@ def classify(calls: list[dict[str, Any]], success: bool, steps: int, max_steps: 
     }
     if shut:
         i = shut[0]
-        row.update(close_xy_cm=round(100 * float(xy[i]), 2), close_dz_cm=round(100 * float(rel[i, 2]), 2))
-        row["close_eef_xy_cm"] = [round(100 * float(v), 2) for v in eef[i, :2]]
+        row.update(
+            close_xy_cm=round(100 * float(xy[i]), 2),
+            close_dz_cm=round(100 * float(rel[i, 2]), 2),
+            close_eef_xy_cm=[round(100 * float(v), 2) for v in eef[i, :2]],
+        )
     if success:
         row["outcome"] = "success"
     elif not shut:
@@ -141,9 +145,7 @@ def main() -> None:
         {"episode": e.index, **classify(calls, e.success, e.steps, res.max_steps)}
         for e, calls in zip(res.episodes, rec.episodes)
     ]
-    counts: dict[str, int] = {}
-    for r in rows:
-        counts[r["outcome"]] = counts.get(r["outcome"], 0) + 1
+    counts = dict(Counter(r["outcome"] for r in rows))
     print(f"\n{args.task} v{version}: {res.successes}/{res.n_episodes} ({time.perf_counter() - t0:.0f} s)")
     print("outcomes:", ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
     cols = (

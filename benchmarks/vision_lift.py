@@ -282,22 +282,22 @@ def main() -> None:
         "SDP_MODEL_CONFIG": json.dumps(model),
         "SDP_TRAIN_CONFIG": json.dumps({"batch_size": args.batch, "lr": args.lr}),
     }
-    curve: dict[str, Any] = (
+    opts: dict[str, Any] = (  # the learn call's options beyond steps and keys
         {"eval_every": args.eval_every, "eval_episodes": args.eval_episodes, "eval_seed": args.eval_seed}
         if args.eval_every
         else {}
     )
     if args.random_crop:
-        curve["random_crop"] = True
+        opts["random_crop"] = True
     ev = lambda t, n=args.episodes: lambda: evaluated(client, t, n, args.eval_seed, args.max_steps)  # noqa: E731
     with Service(d / "service", env) as client:
         rendered("lift")
-        phase(("lift", "train"), lambda: learn(client, "lift", frames_file("lift"), args.steps, curve))
+        phase(("lift", "train"), lambda: learn(client, "lift", frames_file("lift"), args.steps, opts))
         phase(("lift", "evaluate"), ev("lift"))
         if args.only == "lift":
             return
         rendered("can")
-        phase(("can", "train"), lambda: learn(client, "can", frames_file("can"), args.steps, curve))
+        phase(("can", "train"), lambda: learn(client, "can", frames_file("can"), args.steps, opts))
         phase(("can", "evaluate"), ev("can", args.can_episodes or args.episodes))
         phase(("lift_after_can", "evaluate"), ev("lift"))
     same = (

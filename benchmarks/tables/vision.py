@@ -55,14 +55,18 @@ def _minutes(s: float | None) -> str:
     return "—" if s is None else f"{s / 60:.1f} min"
 
 
+def _trainable(params: dict[str, Any], word: str = "") -> str | None:
+    """'T of N[ word] (share)' from a stage's parameter counts, or None without them."""
+    if not params.get("total"):
+        return None
+    t, n = params["trainable"], params["total"]
+    return f"{t:,} of {n:,}{' ' + word if word else ''} ({t / n:.1%})"
+
+
 def _stage(r: dict[str, Any], task: str) -> str:
-    """'trainable of total (share), success' of one stage of a run."""
-    tr = (r.get(task) or {}).get("train") or {}
-    p = tr.get("params") or {}
-    share = (
-        f"{p['trainable']:,} of {p['total']:,} ({p['trainable'] / p['total']:.1%})" if p.get("total") else "—"
-    )
-    return f"{share} | {cell((r.get(task) or {}).get('evaluate'))}"
+    """'trainable of total (share) | success' of one stage of a run."""
+    params = ((r.get(task) or {}).get("train") or {}).get("params") or {}
+    return f"{_trainable(params) or '—'} | {cell((r.get(task) or {}).get('evaluate'))}"
 
 
 def ownership_section(own: dict[str, Any], shared: dict[str, Any]) -> list[str]:
@@ -141,13 +145,12 @@ def vision_section(path: Path = RESULTS, shared: Path = SHARED) -> list[str]:
             )
         tr = (r.get(task) or {}).get("train")
         if tr:
-            p = tr.get("params") or {}
-            share = p["trainable"] / p["total"] if p.get("total") else None
             detail = (
                 f"{tr.get('steps')} steps at {tr.get('samples_per_s')} samples/s, {tr.get('stage')} stage"
             )
-            if share is not None:
-                detail += f", {p['trainable']:,} of {p['total']:,} trainable ({share:.1%})"
+            trainable = _trainable(tr.get("params") or {}, "trainable")
+            if trainable:
+                detail += f", {trainable}"
             out.append(f"| train {task} | {_minutes(tr.get('train_wall_s'))} | {detail} |")
         ev = (r.get(task) or {}).get("evaluate")
         if ev:
